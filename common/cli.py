@@ -1,0 +1,76 @@
+"""The one console script, ``softsmith``, with a subcommand per job.
+
+Each subcommand's implementation is imported only when it runs, so ``softsmith router`` does not pay for
+matplotlib and ``softsmith experiment`` does not import zenoh. Errors that softsmith raises on purpose
+(bad config, unknown method, unreadable recording) end the command with a one-line message and exit
+status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Callable, Sequence
+
+from common.errors import SoftsmithError
+
+# subcommand -> (module, function name, one-line help). The module's ``add_arguments(parser)`` is called
+# if it exists under the name ``add_<function>_arguments``.
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "experiment": ("experiments.commands", "experiment", "run one in-process closed-loop experiment"),
+    "demo": ("experiments.commands", "demo", "the `make run` job: each method at one gain, compared"),
+    "identify": ("experiments.commands", "identify", "identify the SINDYc model of the arm (pysindy)"),
+}
+
+
+def _register(sub: argparse._SubParsersAction, name: str, module: str, func: str, help_text: str) -> None:
+    parser = sub.add_parser(name, help=help_text, description=help_text)
+    mod = importlib.import_module(module)
+    adder: Callable[[argparse.ArgumentParser], None] | None = getattr(mod, f"add_{func}_arguments", None)
+    if adder is not None:
+        adder(parser)
+    parser.set_defaults(_handler=(module, func))
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="softsmith", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, func, help_text) in COMMANDS.items():
+        if only is None or name == only:
+            _register(sub, name, module, func, help_text)
+        else:
+            sub.add_parser(name, help=help_text)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # Register only the chosen subcommand fully (its module import may be heavy).
+    chosen = next((a for a in argv if a in COMMANDS), None)
+    parser = build_parser(only=chosen)
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    if not getattr(args, "_handler", None):
+        parser.print_help()
+        return 2
+    module, func = args._handler
+    try:
+        result = getattr(importlib.import_module(module), func)(args)
+    except SoftsmithError as exc:
+        print(f"softsmith {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"softsmith {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,198 @@
+"""The learned Smith predictor: KRLST on [pose, velocity, command-history features].
+
+Timing (DESIGN.md, one convention everywhere). At tick k, with D = ``delay_ticks``:
+
+- inputs: the measured pose x_k, the observer velocity xdot_hat_k and the applied command u_{k-1};
+- ``z_k = [N_x (x_k - x_ref), N_v xdot_hat_k, N_f features_k]`` (features summarise u up to u_{k-1});
+- inference: ``y_hat_k = N_y^-1 mean(z_k)``, the predicted pose change x_{k+D} - x_k (6 components:
+  position in m, rotation-vector change in rad), with its variance;
+- training pair available at tick k: ``(z_{k-D}, N_y (x_k - x_{k-D}))``. The inputs z are *buffered*
+  (by tick) when they are built, never recomputed, so the pair is exactly what inference saw.
+
+Per tick the caller does ``prepare`` (build z_k, buffer it, form the pair of tick k), ``infer(z_k)`` and
+``learn(pair)``; the in-process runner calls them in this order through :meth:`step`, the predictor
+service runs ``learn`` on a worker thread. Inference at tick k therefore uses the model trained on the
+pairs up to tick k-1 (the pair of tick k is learned right after the correction is out).
+
+Normalisation (divide by a scale, per group, after centring): the pose is centred on ``x_ref`` (the
+first pose seen after ``reset``, i.e. the arm at rest) and divided by ``pose_scale``; the velocity by
+``velocity_scale``; the features (commands centred on ``command_center_rad``) by ``feature_scale``
+(one value per LDN state index / per history age, or a single value); the targets by ``target_scale``.
+KRLST's back-to-prior forgetting pulls towards a zero-mean, unit-variance prior, so these scales should
+put every group and the target at order 1.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.errors import ConfigError, InputError
+from services.predictor.features import FeatureBuilder, FeatureParams
+from services.predictor.krlst import KRLST, KRLSTParams
+
+POSE_DIM = 6
+
+
+def _positive_tuple(name: str, values: tuple[float, ...], n: int | None = None) -> None:
+    if n is not None and len(values) not in (1, n):
+        raise ConfigError(f"{name} needs 1 or {n} values, got {len(values)}")
+    if not values or not all(v > 0 for v in values):
+        raise ConfigError(f"{name} must be positive and finite, got {values}")
+    if not all(np.isfinite(values)):
+        raise ConfigError(f"{name} must be finite, got {values}")
+
+
+@dataclass(frozen=True)
+class NormalisationParams:
+    """Divisors per input group and for the target (see the module docstring)."""
+
+    pose_scale: tuple[float, ...] = (0.02, 0.02, 0.02, 0.2, 0.2, 0.2)
+    velocity_scale: tuple[float, ...] = (0.05, 0.05, 0.05, 0.5, 0.5, 0.5)
+    feature_scale: tuple[float, ...] = (0.3,)
+    target_scale: tuple[float, ...] = (0.005, 0.005, 0.005, 0.05, 0.05, 0.05)
+    command_center_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        _positive_tuple("pose_scale", self.pose_scale, POSE_DIM)
+        _positive_tuple("velocity_scale", self.velocity_scale, POSE_DIM)
+        _positive_tuple("feature_scale", self.feature_scale)
+        _positive_tuple("target_scale", self.target_scale, POSE_DIM)
+        if not np.isfinite(self.command_center_rad):
+            raise ConfigError("command_center_rad must be finite")
+
+
+@dataclass(frozen=True)
+class PredictorParams:
+    """Everything the learned Smith predictor needs; ``features.method`` picks ldn3 / hist3 / hist7."""
+
+    features: FeatureParams = field(default_factory=FeatureParams)
+    normalisation: NormalisationParams = field(default_factory=NormalisationParams)
+    krlst: KRLSTParams = field(default_factory=KRLSTParams)
+
+
+@dataclass(frozen=True)
+class TrainingPair:
+    """(z_{k-D}, normalised x_k - x_{k-D}), formed at tick ``tick`` = k."""
+
+    tick: int
+    z: np.ndarray
+    y: np.ndarray
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The correction for tick ``tick``: y_hat_k ~ x_{k+D} - x_k and its variance (SI units)."""
+
+    tick: int
+    correction: np.ndarray
+    variance: np.ndarray
+    trained: bool
+
+
+class LearnedSmithPredictor:
+    """Learned Smith predictor (see the module docstring for the equations and the timing)."""
+
+    def __init__(
+        self, params: PredictorParams, *, n_servos: int = 6, delay_ticks: int = 7, dt_s: float = 0.02
+    ) -> None:
+        if delay_ticks < 1:
+            raise ConfigError(f"delay_ticks must be >= 1, got {delay_ticks}")
+        self.params = params
+        self.n_servos = n_servos
+        self.delay_ticks = delay_ticks
+        self.dt_s = dt_s
+        norm = params.normalisation
+        self.features = FeatureBuilder(
+            params.features,
+            n_servos=n_servos,
+            delay_ticks=delay_ticks,
+            dt_s=dt_s,
+            command_center_rad=norm.command_center_rad,
+        )
+        per = self.features.size_per_servo
+        fs = np.asarray(norm.feature_scale, float)
+        if fs.size not in (1, per):
+            raise ConfigError(f"feature_scale needs 1 or {per} values for {params.features.method}, got {fs.size}")
+        # Features are servo-major: [servo0 index0..per-1, servo1 ...] -> tile the per-index scale.
+        feature_scale = np.tile(np.broadcast_to(fs, (per,)), n_servos)
+        self._input_scale = np.concatenate(
+            [
+                np.broadcast_to(np.asarray(norm.pose_scale, float), (POSE_DIM,)),
+                np.broadcast_to(np.asarray(norm.velocity_scale, float), (POSE_DIM,)),
+                feature_scale,
+            ]
+        )
+        self._target_scale = np.broadcast_to(np.asarray(norm.target_scale, float), (POSE_DIM,)).copy()
+        self.input_dim = self._input_scale.size
+        self.model = KRLST.from_params(params.krlst, n_outputs=POSE_DIM)
+        self.reset()
+
+    def reset(self, u_init_rad: np.ndarray | None = None) -> None:
+        """Forget everything: the model, the buffers and the pose reference."""
+        u0 = np.full(self.n_servos, self.params.normalisation.command_center_rad) if u_init_rad is None else u_init_rad
+        self.features.reset(u0)
+        self.model.reset()
+        self._x_ref: np.ndarray | None = None
+        # Buffered (tick, z, x) of the last D + 1 ticks: enough to form the pair of the current tick.
+        self._buffer: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=self.delay_ticks + 1)
+        self._last_tick: int | None = None
+        self.updates = 0
+
+    # -- the three parts of a tick -------------------------------------------------------------------
+
+    def prepare(
+        self, k: int, pose: np.ndarray, velocity: np.ndarray, u_prev_rad: np.ndarray
+    ) -> tuple[np.ndarray, TrainingPair | None]:
+        """Build and buffer z_k from x_k, xdot_hat_k and u_{k-1}; return (z_k, the pair of tick k or None).
+
+        Ticks must increase; a gap is allowed (a missed tick in real time) and simply leaves no pair for
+        the ticks whose partner is missing - a pair is only ever formed from ticks exactly D apart.
+        """
+        x = _check_vec("pose", pose, POSE_DIM)
+        v = _check_vec("velocity", velocity, POSE_DIM)
+        if self._last_tick is not None and k <= self._last_tick:
+            raise InputError(f"tick {k} is not after the last tick {self._last_tick}")
+        feats = self.features.step(u_prev_rad)  # validates u, raises before any state changes otherwise
+        if self._x_ref is None:
+            self._x_ref = x.copy()
+        z = np.concatenate([x - self._x_ref, v, feats]) / self._input_scale
+        pair = None
+        for tick, z_old, x_old in self._buffer:
+            if tick == k - self.delay_ticks:
+                pair = TrainingPair(tick=k, z=z_old, y=(x - x_old) / self._target_scale)
+                break
+        self._buffer.append((k, z, x.copy()))
+        self._last_tick = k
+        return z, pair
+
+    def infer(self, k: int, z: np.ndarray) -> Prediction:
+        """y_hat_k = N_y^-1 mean(z_k) and its variance; zero with the prior variance before training."""
+        if self.model.dictionary_size == 0:
+            return Prediction(k, np.zeros(POSE_DIM), self._target_scale**2, trained=False)
+        mean, var = self.model.predict(z[None, :])
+        return Prediction(k, mean[0] * self._target_scale, var[0] * self._target_scale**2, trained=True)
+
+    def learn(self, pair: TrainingPair) -> None:
+        """One KRLST update on a buffered training pair."""
+        self.model.update(pair.z, pair.y)
+        self.updates += 1
+
+    def step(self, k: int, pose: np.ndarray, velocity: np.ndarray, u_prev_rad: np.ndarray) -> Prediction:
+        """prepare -> infer -> learn, the in-process order (inference before this tick's training)."""
+        z, pair = self.prepare(k, pose, velocity, u_prev_rad)
+        prediction = self.infer(k, z)
+        if pair is not None:
+            self.learn(pair)
+        return prediction
+
+
+def _check_vec(name: str, value: np.ndarray, n: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n,):
+        raise InputError(f"{name} must have shape ({n},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} contains NaN or Inf")
+    return arr
