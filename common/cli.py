@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "experiment": ("experiments.commands", "experiment", "run one in-process closed-loop experiment"),
     "demo": ("experiments.commands", "demo", "the `make run` job: each method at one gain, compared"),
     "identify": ("experiments.commands", "identify", "identify the SINDYc model of the arm (pysindy)"),
+    "study": ("experiments.study", "study", "run or resume the study grid: statistics, REPORT.md, figures, results.csv"),
 }
 
 

@@ -108,7 +108,13 @@ def test_prequential_modelling_error_well_below_no_pred(method):
     plant = DelayedPlant(seed=3)
     U = _smooth_excitation(n, seed=4)
     params = _params(method)
-    params = replace(params, krlst=replace(params.krlst, length_scale=3.0, forgetting=0.999))
+    # Normalisation set to this plant's signal ranges (the paper's offline stage): poses ~2 cm,
+    # velocities ~5 cm/s, commands ~1 rad.
+    params = replace(
+        params,
+        krlst=replace(params.krlst, length_scale=5.0, forgetting=0.999),
+        normalisation=replace(params.normalisation, pose_scale=(0.02,), velocity_scale=(0.05,), feature_scale=(1.0,)),
+    )
     pred = LearnedSmithPredictor(params, n_servos=6, delay_ticks=D, dt_s=0.02)
     x, x_prev, u_prev = np.zeros(6), np.zeros(6), np.zeros(6)
     xs, ys = [], []

@@ -1,0 +1,621 @@
+"""The study (paper, Section V): the grid methods x gains x seeds of closed-loop runs, parallel and resumable.
+
+Every run is independent: worker processes (``ProcessPoolExecutor``, *spawn* start method - never fork,
+so no parent state such as an open session or a BLAS thread pool leaks into a child) each build the
+config and load the SINDYc model once, in their initializer, then run the jobs they are given. A job is
+small and picklable (method, gain, seed, folder, the run function); the worker writes the run's files
+itself, so no trace crosses the process boundary.
+
+A study folder::
+
+    study.json                      the settings; a rerun into the same folder must use the same ones
+    runs/<method>-<gain>-seed<N>.npz   the run's trace (``experiments.trace.Trace``)
+    runs/<method>-<gain>-seed<N>.json  its metrics, written last: its presence means the run is done
+    failed.json                     run name -> error text for runs that raised (retried by a rerun)
+    results.csv                     one row per run x phase (the tidy table)
+    REPORT.md  tables.json  cells.csv  figure3.png  figure4.png   (``softsmith study``)
+
+Both per-run files are written to a temporary name and renamed, so a killed study never leaves a half
+file under a final name, and a rerun skips exactly the runs whose json exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import logging
+import multiprocessing
+import os
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common.errors import ConfigError, RecordingError
+
+log = logging.getLogger(__name__)
+
+METHODS = ("baseline", "ldn3", "hist3", "hist7")
+GAINS = ("low", "medium", "high")
+PHASES = ("transient", "stable")
+METRIC_COLUMNS = ("tracking_rms_mm", "modelling_rms_mm", "no_pred_rms_mm")
+TABLE_COLUMNS = ("method", "gain", "seed", "phase", *METRIC_COLUMNS, "wall_s")
+# --quick: 24 s runs with the protocol shortened in proportion (8 s spiral, transient phase to 9 s)
+QUICK_SEEDS = 2
+QUICK_DURATION_S = 24.0
+QUICK_OVERRIDES = ("trajectory.spiral_s=8.0", "protocol.transient_end_s=9.0")
+# per-worker BLAS threads: the grid is parallel across processes already
+_SINGLE_THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
+
+
+@dataclass(frozen=True)
+class StudySpec:
+    """The grid: ``methods`` x ``gains`` x ``seeds`` runs of ``duration_s`` each.
+
+    ``seeds`` is a count N (seeds 0 .. N-1) or an explicit tuple. ``overrides`` (``section.key=value``)
+    and ``config_paths`` (TOML files) are applied over ``config/default.toml`` in every worker;
+    ``duration_s`` is applied last, as ``protocol.duration_s``. The same seed is used for every method
+    and gain, so the cells are paired by noise realisation.
+    """
+
+    methods: tuple[str, ...] = METHODS
+    gains: tuple[str, ...] = GAINS
+    seeds: int | tuple[int, ...] = 20
+    duration_s: float = 60.0
+    overrides: tuple[str, ...] = ()
+    config_paths: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        for kind, values, choices in (("method", self.methods, METHODS), ("gain", self.gains, GAINS)):
+            if not values:
+                raise ConfigError(f"the study needs at least one {kind}")
+            bad = [v for v in values if v not in choices]
+            if bad:
+                raise ConfigError(f"unknown {kind} {', '.join(map(repr, bad))}; valid: {', '.join(choices)}")
+            if len(set(values)) != len(values):
+                raise ConfigError(f"repeated {kind} in {values}")
+        if isinstance(self.seeds, bool) or not isinstance(self.seeds, int | tuple):
+            raise ConfigError(f"seeds must be a count or a tuple of ints, got {self.seeds!r}")
+        if isinstance(self.seeds, int):
+            if not self.seeds >= 1:
+                raise ConfigError(f"seeds (a count) must be >= 1, got {self.seeds}")
+        else:
+            if not self.seeds or any(
+                isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in self.seeds
+            ):
+                raise ConfigError(f"seeds must be a non-empty tuple of ints >= 0, got {self.seeds!r}")
+            if len(set(self.seeds)) != len(self.seeds):
+                raise ConfigError(f"repeated seed in {self.seeds}")
+        if not self.duration_s > 0:
+            raise ConfigError(f"duration_s must be > 0, got {self.duration_s}")
+
+    @property
+    def seed_list(self) -> tuple[int, ...]:
+        return tuple(range(self.seeds)) if isinstance(self.seeds, int) else tuple(self.seeds)
+
+    def all_overrides(self) -> tuple[str, ...]:
+        """The ``--set`` list every run uses: the user's overrides, then the duration."""
+        return (*self.overrides, f"protocol.duration_s={float(self.duration_s)!r}")
+
+    def grid(self) -> Iterator[tuple[str, str, int]]:
+        """(method, gain, seed) in table order: method, then gain, then seed."""
+        for method in self.methods:
+            for gain in self.gains:
+                for seed in self.seed_list:
+                    yield method, gain, seed
+
+    def n_runs(self) -> int:
+        return len(self.methods) * len(self.gains) * len(self.seed_list)
+
+    def settings(self) -> dict[str, Any]:
+        """What a rerun into the same folder must match (the grid itself may grow or shrink)."""
+        return {
+            "duration_s": float(self.duration_s),
+            "overrides": list(self.overrides),
+            "config_paths": [str(p) for p in self.config_paths],
+            "config_sha256": [_sha256(p) for p in self.config_paths],
+        }
+
+
+def run_name(method: str, gain: str, seed: int) -> str:
+    return f"{method}-{gain}-seed{seed}"
+
+
+def _sha256(path: str | Path) -> str:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file not found: {path}") from exc
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the default run: the in-process closed loop (imported in the worker only)
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """What a worker builds once: the experiment config and the SINDYc model the controller uses."""
+
+    config: Any
+    model: Any
+
+
+def load_context(spec: StudySpec) -> RunContext:
+    """The default ``setup_fn``: the config (defaults <- files <- overrides <- duration) and the model."""
+    from experiments.config import load_experiment_config
+    from services.controller.sindy import SindyModel
+
+    config = load_experiment_config(spec.config_paths, spec.all_overrides())
+    return RunContext(config, SindyModel.load(config.model.resolved()))
+
+
+def run_closed_loop(context: RunContext, *, method: str, gain: str, seed: int):
+    """The default ``run_fn``: ``experiments.closed_loop.run_experiment`` with the worker's cached model."""
+    from experiments.closed_loop import run_experiment
+
+    return run_experiment(context.config, method=method, gain=gain, seed=seed, model=context.model)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the worker side
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(setup_fn: Callable[[StudySpec], Any], spec: StudySpec) -> None:
+    """Pool initializer: build the run context once per process; a failure is kept and reported per job."""
+    _WORKER.clear()
+    try:
+        _WORKER["context"] = setup_fn(spec)
+    except Exception:  # reported as each job's failure: one clear error per run instead of a dead pool
+        _WORKER["setup_error"] = "worker setup failed:\n" + traceback.format_exc()
+
+
+@dataclass(frozen=True)
+class _Job:
+    method: str
+    gain: str
+    seed: int
+    runs_dir: str
+    run_fn: Callable[..., Any]
+
+    @property
+    def name(self) -> str:
+        return run_name(self.method, self.gain, self.seed)
+
+
+def _run_job(job: _Job) -> dict[str, Any]:
+    """Run one grid point and write its trace and metrics; any exception becomes a failure record."""
+    try:
+        if "setup_error" in _WORKER:
+            raise RuntimeError(_WORKER["setup_error"])
+        result = job.run_fn(_WORKER["context"], method=job.method, gain=job.gain, seed=job.seed)
+        record = {
+            "name": job.name,
+            "method": job.method,
+            "gain": job.gain,
+            "seed": job.seed,
+            **result.metrics.as_dict(),
+            "wall_s": float(result.wall_s),
+            "meta": result.trace.meta,
+        }
+        write_run(Path(job.runs_dir), job.name, result.trace, record)
+        return {"name": job.name, "ok": True, "wall_s": float(result.wall_s)}
+    except Exception as exc:  # the study records the run as failed and goes on (the report counts them)
+        return {
+            "name": job.name,
+            "ok": False,
+            "error": f"{type(exc).__name__}: {exc}",
+            "traceback": traceback.format_exc(),
+        }
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_run(runs_dir: Path, name: str, trace, record: dict[str, Any]) -> None:
+    """Trace first, metrics json last, each via a temporary name + rename (the json marks completion)."""
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    tmp_npz = runs_dir / f".{name}.{os.getpid()}.tmp.npz"  # np.savez appends .npz to other names
+    trace.save(tmp_npz)
+    os.replace(tmp_npz, runs_dir / f"{name}.npz")
+    _atomic_write_text(runs_dir / f"{name}.json", json.dumps(record, indent=1, allow_nan=True))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the parent side
+
+
+def default_workers() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """Spawned children read the environment at start: give them one BLAS thread each, restore after."""
+    saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
+    os.environ.update({k: v for k, v in _SINGLE_THREAD_ENV.items() if saved[k] is None})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+
+
+def _check_settings(out_dir: Path, spec: StudySpec) -> None:
+    path = out_dir / "study.json"
+    settings = spec.settings()
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise RecordingError(f"{path}: unreadable ({exc})") from exc
+        if old.get("settings") != settings:
+            raise ConfigError(
+                f"{out_dir} holds a study run with other settings ({old.get('settings')}), "
+                f"this one has {settings}: use another --out, or delete the folder"
+            )
+    _atomic_write_text(path, json.dumps({"settings": settings, "spec_last_run": _spec_dict(spec)}, indent=1))
+
+
+def _spec_dict(spec: StudySpec) -> dict[str, Any]:
+    return {
+        "methods": list(spec.methods),
+        "gains": list(spec.gains),
+        "seeds": list(spec.seed_list),
+        "duration_s": spec.duration_s,
+        "overrides": list(spec.overrides),
+        "config_paths": list(spec.config_paths),
+    }
+
+
+def read_failed(out_dir: str | Path) -> dict[str, dict[str, Any]]:
+    """``failed.json`` of a study folder (run name -> {method, gain, seed, error, traceback}); {} if none."""
+    path = Path(out_dir) / "failed.json"
+    if not path.exists():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise RecordingError(f"{path}: unreadable ({exc})") from exc
+
+
+def run_study(
+    spec: StudySpec,
+    out_dir: str | Path,
+    *,
+    workers: int | None = None,
+    progress: bool = True,
+    run_fn: Callable[..., Any] | None = None,
+    setup_fn: Callable[[StudySpec], Any] | None = None,
+):
+    """Run (or resume) the grid into ``out_dir`` and return the tidy table (also written as results.csv).
+
+    ``run_fn(context, *, method, gain, seed)`` returns an object with ``.trace`` (a Trace), ``.metrics``
+    (``.as_dict()`` -> tracking/modelling/no_pred per phase) and ``.wall_s``; ``context`` is what
+    ``setup_fn(spec)`` built once in the worker. Defaults: the in-process closed loop and
+    :func:`load_context`. Both must be importable module-level functions (they are pickled by name for
+    the spawned workers). ``workers`` defaults to every core this process may use.
+    """
+    import tqdm
+
+    run_fn = run_fn or run_closed_loop
+    setup_fn = setup_fn or load_context
+    out_dir = Path(out_dir)
+    runs_dir = out_dir / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    _check_settings(out_dir, spec)
+    for stale in runs_dir.glob(".*.tmp*"):  # left by a killed worker; never a final name
+        stale.unlink()
+    failed = read_failed(out_dir)
+    todo = []
+    for method, gain, seed in spec.grid():
+        name = run_name(method, gain, seed)
+        if (runs_dir / f"{name}.json").exists():
+            failed.pop(name, None)
+        else:
+            todo.append(_Job(method, gain, seed, str(runs_dir), run_fn))
+    n_workers = default_workers() if workers is None else int(workers)
+    if n_workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    log.info(
+        "study %s: %d runs, %d done, %d to run on %d workers",
+        out_dir,
+        spec.n_runs(),
+        spec.n_runs() - len(todo),
+        len(todo),
+        min(n_workers, max(len(todo), 1)),
+    )
+    if todo:
+        ctx = multiprocessing.get_context("spawn")
+        bar = tqdm.tqdm(total=len(todo), desc="study", unit="run", file=sys.stderr, disable=not progress)
+        with (
+            _single_threaded_children(),
+            ProcessPoolExecutor(
+                max_workers=min(n_workers, len(todo)),
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(setup_fn, spec),
+            ) as pool,
+        ):
+            n_failed = 0
+            try:
+                by_future = {pool.submit(_run_job, job): job for job in todo}
+                for fut in as_completed(by_future):
+                    job = by_future[fut]
+                    try:
+                        out = fut.result()
+                    except BrokenProcessPool as exc:  # a worker died (signal, os._exit): the pool is gone
+                        out = {
+                            "name": job.name,
+                            "ok": False,
+                            "error": f"worker process died: {exc}",
+                            "traceback": "",
+                        }
+                    if out["ok"]:
+                        failed.pop(job.name, None)
+                    else:
+                        failed[job.name] = {
+                            "method": job.method,
+                            "gain": job.gain,
+                            "seed": job.seed,
+                            "error": out["error"],
+                            "traceback": out["traceback"],
+                        }
+                        _atomic_write_text(out_dir / "failed.json", json.dumps(failed, indent=1))
+                        log.warning("run %s failed: %s", job.name, out["error"].splitlines()[0])
+                    bar.update(1)
+                    n_failed += not out["ok"]
+                    bar.set_postfix(failed=n_failed)
+            except KeyboardInterrupt:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            finally:
+                bar.close()
+    if failed:
+        _atomic_write_text(out_dir / "failed.json", json.dumps(failed, indent=1))
+    elif (out_dir / "failed.json").exists():
+        (out_dir / "failed.json").unlink()
+    table = results_table(out_dir, spec)
+    grid_names = {run_name(*g) for g in spec.grid()}
+    table.attrs["failed"] = {k: v["error"] for k, v in failed.items() if k in grid_names}
+    table.attrs["n_runs"] = spec.n_runs()
+    tmp = out_dir / f".results.csv.{os.getpid()}.tmp"
+    table.to_csv(tmp, index=False)
+    os.replace(tmp, out_dir / "results.csv")
+    return table
+
+
+def results_table(out_dir: str | Path, spec: StudySpec):
+    """The tidy table from the per-run json files of the grid: one row per run x phase, in grid order."""
+    import pandas as pd
+
+    runs_dir = Path(out_dir) / "runs"
+    rows = []
+    for method, gain, seed in spec.grid():
+        path = runs_dir / f"{run_name(method, gain, seed)}.json"
+        if not path.exists():
+            continue
+        try:
+            rec = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise RecordingError(f"{path}: unreadable run record ({exc})") from exc
+        for phase in PHASES:
+            row: dict[str, Any] = {"method": method, "gain": gain, "seed": seed, "phase": phase}
+            for col in METRIC_COLUMNS:
+                per_phase = rec.get(col) or {}
+                value = per_phase.get(phase)
+                row[col] = float("nan") if value is None else float(value)
+            row["wall_s"] = float(rec.get("wall_s", float("nan")))
+            rows.append(row)
+    return pd.DataFrame(rows, columns=list(TABLE_COLUMNS))
+
+
+def load_study_table(out_dir: str | Path):
+    """``results.csv`` of a finished study (seed as int; NaN where a metric does not apply)."""
+    import pandas as pd
+
+    path = Path(out_dir) / "results.csv"
+    if not path.exists():
+        raise RecordingError(f"no results.csv in {out_dir}")
+    return pd.read_csv(path)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the CLI: softsmith study
+
+
+def add_study_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--runs",
+        type=int,
+        default=None,
+        metavar="N",
+        help=f"seeds per cell (default 20; {QUICK_SEEDS} with --quick)",
+    )
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        choices=METHODS,
+        metavar="M",
+        help=f"methods to run (default all: {' '.join(METHODS)})",
+    )
+    parser.add_argument(
+        "--gains",
+        nargs="+",
+        default=None,
+        choices=GAINS,
+        metavar="G",
+        help=f"gains to run (default all: {' '.join(GAINS)})",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, metavar="K", help="worker processes (default: every core)"
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help=f"run length in s (default 60; {QUICK_DURATION_S:g} with --quick)",
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="study folder (default results/study, results/study-quick with --quick); "
+        "an existing one is resumed",
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"{QUICK_SEEDS} seeds, {QUICK_DURATION_S:g} s runs, shortened protocol "
+        f"({' '.join('--set ' + o for o in QUICK_OVERRIDES)})",
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON summary object last")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="TOML file(s) merged over config/default.toml, in order",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override one config value in every run, e.g. --set predictor.krlst.budget=60",
+    )
+
+
+def spec_from_args(args: argparse.Namespace) -> StudySpec:
+    """The grid the CLI arguments ask for (``--quick`` first, explicit options over it)."""
+    quick = bool(getattr(args, "quick", False))
+    seeds = args.runs if args.runs is not None else (QUICK_SEEDS if quick else 20)
+    duration = args.duration if args.duration is not None else (QUICK_DURATION_S if quick else 60.0)
+    overrides = (*(QUICK_OVERRIDES if quick else ()), *args.overrides)  # the user's --set wins
+    return StudySpec(
+        methods=tuple(args.methods or METHODS),
+        gains=tuple(args.gains or GAINS),
+        seeds=int(seeds),
+        duration_s=float(duration),
+        overrides=tuple(overrides),
+        config_paths=tuple(str(p) for p in args.config),
+    )
+
+
+def _figure_protocol(spec: StudySpec) -> dict[str, float]:
+    """Spiral end and circle speed for the figures, from the runs' config (fails fast on a bad --set)."""
+    from experiments.config import load_experiment_config
+
+    traj = load_experiment_config(spec.config_paths, spec.all_overrides()).trajectory
+    return {"spiral_end_s": float(traj.spiral_s), "omega_rad_s": float(traj.omega_rad_s)}
+
+
+def study(
+    args: argparse.Namespace,
+    *,
+    run_fn: Callable[..., Any] | None = None,
+    setup_fn: Callable[[StudySpec], Any] | None = None,
+) -> int:
+    """``softsmith study``: run or resume the grid, then statistics, REPORT.md, figures, results.csv.
+
+    Exit status 0 when at least one run succeeded, 1 when none did. With ``--json`` the human output
+    goes to stderr and one JSON object is printed last on stdout.
+    """
+    from experiments.report import (
+        build_report,
+        load_paper_tables,
+        render_findings,
+        summary_json,
+        write_report,
+    )
+    from experiments.study_figures import figure3, figure4
+
+    start = time.perf_counter()
+    spec = spec_from_args(args)
+    out = Path(args.out or ("results/study-quick" if args.quick else "results/study"))
+    stream = sys.stderr if args.json else sys.stdout
+    # with the real loop, load the config here once: a bad --set fails before any worker starts
+    protocol = _figure_protocol(spec) if setup_fn is None else {}
+    print(
+        f"softsmith study: {len(spec.methods)} methods x {len(spec.gains)} gains x {len(spec.seed_list)} "
+        f"seeds = {spec.n_runs()} runs of {spec.duration_s:g} s into {out}",
+        file=stream,
+        flush=True,
+    )
+    table = run_study(
+        spec, out, workers=args.workers, progress=not args.no_progress, run_fn=run_fn, setup_fn=setup_fn
+    )
+    failed = table.attrs.get("failed", {})
+    paper = load_paper_tables()
+    wall = {
+        "study_s": time.perf_counter() - start,
+        "runs_total_s": float(table.drop_duplicates(["method", "gain", "seed"])["wall_s"].sum()),
+    }
+    report = build_report(table, paper, failed=failed, n_runs=spec.n_runs())
+    report_path = write_report(table, out, paper, report=report, wall_s=wall)
+    figs = [
+        figure3(
+            out, gains=spec.gains, seed=spec.seed_list[0], spiral_end_s=protocol.get("spiral_end_s", 20.0)
+        ),
+        figure4(out, gains=spec.gains, **protocol),
+    ]
+    wall["study_s"] = time.perf_counter() - start
+    print(render_findings(report), file=stream)
+    n_done = spec.n_runs() - len(failed)
+    print(
+        f"runs: {n_done} of {spec.n_runs()} done, {len(failed)} failed"
+        + (f" (see {out / 'failed.json'})" if failed else ""),
+        file=stream,
+    )
+    print(
+        f"report: {report_path}\nfigures: {', '.join(str(f) for f in figs)}\nresults: {out / 'results.csv'}",
+        file=stream,
+    )
+    print(f"wall: {wall['study_s']:.1f} s (sum over runs {wall['runs_total_s']:.1f} s)", file=stream)
+    if args.json:
+        print(json.dumps(summary_json(table, paper, report=report, wall_s=wall)))
+    return 0 if n_done > 0 else 1
+
+
+__all__ = [
+    "METHODS",
+    "GAINS",
+    "QUICK_OVERRIDES",
+    "StudySpec",
+    "RunContext",
+    "run_name",
+    "load_context",
+    "run_closed_loop",
+    "write_run",
+    "read_failed",
+    "run_study",
+    "results_table",
+    "load_study_table",
+    "add_study_arguments",
+    "spec_from_args",
+    "study",
+]
