@@ -1,0 +1,145 @@
+"""Nonlinear input estimator: the servo command that makes the model's input map realise a desired rate.
+
+Continuous law (paper Section III-C)::
+
+    u_dot = Gamma M(x, u) (v - h(x, u)),       J = dh/du (n_x, n_u),  Gamma = diag(gamma) > 0
+
+with ``M`` one of
+
+- ``"dls"`` (default): damped least squares M = J^T (J J^T + mu^2 I)^-1. Near a singular J (a servo
+  direction that barely moves the tip) it stays bounded, |M| <= 1 / (2 mu), instead of blowing up
+  like the pseudo-inverse; for mu -> 0 and full-rank J it is the right pseudo-inverse, so the error
+  v - h decays at rate Gamma in every direction J can reach.
+- ``"transpose"``: gradient flow M = J^T on |v - h|^2 / 2; simplest, slower where J is small.
+
+Per step (reads x, u_k and v of this tick, produces u_{k+1}): forward Euler then projection onto the
+servo limits::
+
+    u_{k+1} = clip(u_k + dt Gamma M(x, u_k) (v - h(x, u_k)), lower, upper)
+
+Linearising h around u_k, the rate error evolves as (v - h)_{k+1} = (I - dt J Gamma M)(v - h)_k, so the
+step is stable when every eigenvalue of dt J Gamma M lies in (0, 2): dt lambda_max(Gamma J M) < 2
+(for "dls" with a scalar gamma the eigenvalues of J M are s^2 / (s^2 + mu^2) <= 1 over the singular
+values s of J, so dt gamma < 2 suffices; for "transpose" it is dt gamma s_max^2 < 2).
+:meth:`InputEstimator.stability_number` returns dt max|eig(J Gamma M)| for a given point.
+
+The estimator holds no state: the caller owns u (the previous command).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from common.errors import ConfigError, InputError, NumericalError
+
+METHODS = ("dls", "transpose")
+
+
+class InputMap(Protocol):
+    """What the estimator needs from a model (SindyModel provides it)."""
+
+    n_x: int
+    n_u: int
+
+    def h_and_jacobian_u(self, x: ArrayLike, u: ArrayLike) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """``gamma`` (1/s): one value for all inputs or one per input (a bare number is taken as one value);
+    ``method`` "dls" or "transpose"; ``damping_mu`` the DLS damping in units of J ((m/s)/rad)."""
+
+    gamma: tuple[float, ...] = (20.0,)
+    method: str = "dls"
+    damping_mu: float = 0.01
+
+    def __post_init__(self) -> None:
+        gamma = self.gamma
+        if isinstance(gamma, int | float) and not isinstance(gamma, bool):
+            gamma = (float(gamma),)
+            object.__setattr__(self, "gamma", gamma)
+        if not isinstance(gamma, tuple) or len(gamma) < 1:
+            raise ConfigError(f"estimator.gamma must be a number or a tuple of numbers, got {gamma!r}")
+        for g in gamma:
+            if not (isinstance(g, int | float) and g > 0 and math.isfinite(g)):
+                raise ConfigError(f"estimator.gamma entries must be positive and finite, got {gamma!r}")
+        if self.method not in METHODS:
+            raise ConfigError(f"estimator.method {self.method!r} unknown; valid: {', '.join(METHODS)}")
+        if not (self.damping_mu >= 0 and math.isfinite(self.damping_mu)):
+            raise ConfigError(f"estimator.damping_mu must be >= 0 and finite, got {self.damping_mu!r}")
+
+
+class InputEstimator:
+    """u_{k+1} = clip(u_k + dt Gamma M (v - h(x, u_k)), lower, upper); see the module doc."""
+
+    def __init__(self, params: EstimatorParams, model: InputMap, lower_rad: ArrayLike, upper_rad: ArrayLike):
+        self.params = params
+        self.model = model
+        n_u = int(model.n_u)
+        lower = np.asarray(lower_rad, dtype=float).copy()
+        upper = np.asarray(upper_rad, dtype=float).copy()
+        if lower.shape != (n_u,) or upper.shape != (n_u,):
+            raise ConfigError(f"limits must have shape ({n_u},), got {lower.shape} and {upper.shape}")
+        if not (np.isfinite(lower).all() and np.isfinite(upper).all() and (upper > lower).all()):
+            raise ConfigError(f"limits must be finite with upper > lower, got {lower}, {upper}")
+        if len(params.gamma) == 1:
+            gamma = np.full(n_u, params.gamma[0])
+        elif len(params.gamma) == n_u:
+            gamma = np.asarray(params.gamma, dtype=float)
+        else:
+            raise ConfigError(f"estimator.gamma has {len(params.gamma)} entries, need 1 or {n_u}")
+        self.lower_rad = lower
+        self.upper_rad = upper
+        self.gamma = gamma
+        self._mu2_eye = params.damping_mu**2 * np.eye(int(model.n_x))
+        self._dls = params.method == "dls"
+
+    def _check(self, value: ArrayLike, n: int, name: str) -> np.ndarray:
+        arr = np.asarray(value, dtype=float)
+        if arr.shape != (n,):
+            raise InputError(f"{name} must have shape ({n},), got {arr.shape}")
+        if not np.isfinite(arr).all():
+            raise InputError(f"{name} must be finite, got {arr}")
+        return arr
+
+    def _direction(self, jac: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        """M (v - h): J^T (J J^T + mu^2 I)^-1 r via one solve, or J^T r."""
+        if not self._dls:
+            return jac.T @ residual
+        try:
+            return jac.T @ np.linalg.solve(jac @ jac.T + self._mu2_eye, residual)
+        except np.linalg.LinAlgError as exc:
+            raise NumericalError(f"J J^T + mu^2 I is singular (damping_mu={self.params.damping_mu}): {exc}") from exc
+
+    def step(self, x: ArrayLike, u: ArrayLike, v: ArrayLike, dt_s: float) -> np.ndarray:
+        """Read (x, u_k, v), return u_{k+1} = clip(u_k + dt Gamma M (v - h(x, u_k)), lower, upper).
+
+        Bad input (shape, NaN/Inf, dt_s <= 0) raises InputError; a singular DLS system or a non-finite
+        update raises NumericalError.
+        """
+        x = self._check(x, self.model.n_x, "x")
+        u = self._check(u, self.model.n_u, "u")
+        v = self._check(v, self.model.n_x, "v")
+        if not (isinstance(dt_s, int | float) and dt_s > 0 and math.isfinite(dt_s)):
+            raise InputError(f"dt_s must be positive and finite, got {dt_s!r}")
+        h, jac = self.model.h_and_jacobian_u(x, u)
+        u_next = u + dt_s * self.gamma * self._direction(jac, v - h)
+        if not np.isfinite(u_next).all():
+            raise NumericalError(f"input estimator produced a non-finite command from x={x}, u={u}, v={v}")
+        return np.clip(u_next, self.lower_rad, self.upper_rad)
+
+    def stability_number(self, x: ArrayLike, u: ArrayLike, dt_s: float) -> float:
+        """dt max|eig(J Gamma M)| at (x, u): the Euler step is stable (locally) when this is < 2."""
+        x = self._check(x, self.model.n_x, "x")
+        u = self._check(u, self.model.n_u, "u")
+        _, jac = self.model.h_and_jacobian_u(x, u)
+        if self._dls:
+            m = jac.T @ np.linalg.inv(jac @ jac.T + self._mu2_eye)
+        else:
+            m = jac.T
+        return float(dt_s * np.abs(np.linalg.eigvals(jac @ (self.gamma[:, None] * m))).max())

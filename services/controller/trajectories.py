@@ -1,0 +1,215 @@
+"""Reference trajectories r(t) (6,) with analytic r_dot(t), relative to a centre pose.
+
+All trajectories move the tip position in the XY plane at the constant height
+``z_c + height_offset_m`` around the centre ``(x_c, y_c)`` of ``center_pose`` and hold the orientation
+(rotation vector, rad) at ``center_pose[3:6]``, so r_dot[3:6] = 0. Time is ``t_s = k dt`` at tick k;
+for t_s < 0 every trajectory holds its t = 0 pose with zero rate. Let R = radius_m, w = omega_rad_s,
+T = spiral_s, p0 = phase_rad:
+
+- ``spiral_circle`` (the paper's protocol, Section V): angle th(t) = w t + p0 for all t, radius
+  rho(t) = R t / T for t < T and R after. The angle law is the same on both sides of T, so the angular
+  phase and the position are continuous at T (the radial rate R / T drops to 0 there: r_dot jumps by
+  R / T radially, 2.5 mm/s for the defaults, as with the paper's linear build-up)::
+
+      r_xy = c_xy + rho(t) [cos th, sin th],   r_dot_xy = rho'(t) [cos th, sin th] + rho(t) w [-sin th, cos th]
+
+- ``figure_eight`` (Gerono lemniscate; p0 = 0 starts at the centre): with th = w t + p0,
+  x = R sin th, y = (R/2) sin 2 th.
+- ``lissajous``: x = R sin(a w t + p0), y = R sin(b w t), a, b = lissajous_a, lissajous_b (p0 = 0 starts
+  at the centre).
+- ``hold``: the centre (at the height offset), zero rate.
+- ``waypoints``: a CSV file (``csv_path``) with header columns ``t_s,x_m,y_m,z_m`` (extra columns
+  ignored), strictly increasing t_s, at least 2 rows; positions are offsets from the centre position
+  (``csv_relative = true``, default) or absolute (false). Interpolated by a C2 cubic spline with zero
+  rate at both ends ("clamped"); before the first / after the last time the end point is held with
+  zero rate.
+
+Pure except ``waypoints``, which reads its CSV once at construction (a missing file, bad header or
+bad values raise ConfigError naming the file).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.interpolate import CubicSpline
+
+from common.errors import ConfigError, InputError
+
+TRAJECTORY_NAMES = ("spiral_circle", "figure_eight", "lissajous", "waypoints", "hold")
+WAYPOINT_COLUMNS = ("t_s", "x_m", "y_m", "z_m")
+
+
+@dataclass(frozen=True)
+class TrajectoryParams:
+    """Reference settings; see the module docstring for each trajectory's equations."""
+
+    name: str = "spiral_circle"
+    radius_m: float = 0.05
+    omega_rad_s: float = 0.5
+    spiral_s: float = 20.0
+    height_offset_m: float = 0.0
+    phase_rad: float = 0.0
+    lissajous_a: float = 3.0
+    lissajous_b: float = 2.0
+    csv_path: str = ""
+    csv_relative: bool = True
+
+    def __post_init__(self) -> None:
+        if self.name not in TRAJECTORY_NAMES:
+            raise ConfigError(f"trajectory.name {self.name!r} unknown; valid: {', '.join(TRAJECTORY_NAMES)}")
+        if not (self.radius_m >= 0 and math.isfinite(self.radius_m)):
+            raise ConfigError(f"trajectory.radius_m must be >= 0 and finite, got {self.radius_m!r}")
+        if not math.isfinite(self.omega_rad_s):
+            raise ConfigError(f"trajectory.omega_rad_s must be finite, got {self.omega_rad_s!r}")
+        if not (self.spiral_s > 0 and math.isfinite(self.spiral_s)):
+            raise ConfigError(f"trajectory.spiral_s must be positive, got {self.spiral_s!r}")
+        for key in ("height_offset_m", "phase_rad", "lissajous_a", "lissajous_b"):
+            if not math.isfinite(getattr(self, key)):
+                raise ConfigError(f"trajectory.{key} must be finite, got {getattr(self, key)!r}")
+        if self.name == "waypoints" and not self.csv_path:
+            raise ConfigError("trajectory.csv_path is required for name = 'waypoints'")
+
+
+class Trajectory:
+    """Base: ``sample(t_s) -> (r (6,), r_dot (6,))``; subclasses give the planar part."""
+
+    def __init__(self, params: TrajectoryParams, center_pose: np.ndarray) -> None:
+        self.params = params
+        self.center_pose = center_pose
+        self._base = center_pose.copy()
+        self._base[2] += params.height_offset_m
+
+    def _planar(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position offset (3,) from the base point, its rate (3,)) at t_s >= 0."""
+        raise NotImplementedError
+
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Reference pose r(t_s) (6,) and its analytic rate r_dot(t_s) (6,) (one-sided, right, at kinks)."""
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise InputError(f"t_s must be finite, got {t_s!r}")
+        r = self._base.copy()
+        r_dot = np.zeros(6)
+        if t < 0.0:
+            dp, _ = self._planar(0.0)
+            r[:3] += dp
+            return r, r_dot
+        dp, dv = self._planar(t)
+        r[:3] += dp
+        r_dot[:3] = dv
+        return r, r_dot
+
+
+class SpiralCircle(Trajectory):
+    def _planar(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        p = self.params
+        th = p.omega_rad_s * t_s + p.phase_rad
+        if t_s < p.spiral_s:
+            rho, rho_dot = p.radius_m * t_s / p.spiral_s, p.radius_m / p.spiral_s
+        else:
+            rho, rho_dot = p.radius_m, 0.0
+        c, s = math.cos(th), math.sin(th)
+        w = p.omega_rad_s
+        return (np.array([rho * c, rho * s, 0.0]),
+                np.array([rho_dot * c - rho * w * s, rho_dot * s + rho * w * c, 0.0]))
+
+
+class FigureEight(Trajectory):
+    def _planar(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        p = self.params
+        w = p.omega_rad_s
+        th = w * t_s + p.phase_rad
+        R = p.radius_m
+        return (np.array([R * math.sin(th), 0.5 * R * math.sin(2 * th), 0.0]),
+                np.array([R * w * math.cos(th), R * w * math.cos(2 * th), 0.0]))
+
+
+class Lissajous(Trajectory):
+    def _planar(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        p = self.params
+        w, R, a, b = p.omega_rad_s, p.radius_m, p.lissajous_a, p.lissajous_b
+        return (np.array([R * math.sin(a * w * t_s + p.phase_rad), R * math.sin(b * w * t_s), 0.0]),
+                np.array([R * a * w * math.cos(a * w * t_s + p.phase_rad), R * b * w * math.cos(b * w * t_s), 0.0]))
+
+
+class Hold(Trajectory):
+    def _planar(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(3), np.zeros(3)
+
+
+def read_waypoints(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s (N,), positions (N, 3)) from a CSV with header t_s,x_m,y_m,z_m; bad files raise ConfigError."""
+    path = Path(path)
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            header = [h.strip() for h in (reader.fieldnames or [])]
+            missing = [c for c in WAYPOINT_COLUMNS if c not in header]
+            if missing:
+                raise ConfigError(
+                    f"waypoint file {path}: missing column(s) {', '.join(missing)}; "
+                    f"need {','.join(WAYPOINT_COLUMNS)}, found {','.join(header) or 'no header'}"
+                )
+            rows = []
+            for line_no, row in enumerate(reader, start=2):
+                row = {(k or "").strip(): v for k, v in row.items()}
+                try:
+                    rows.append([float(row[c]) for c in WAYPOINT_COLUMNS])
+                except (TypeError, ValueError) as exc:
+                    raise ConfigError(f"waypoint file {path}, line {line_no}: not a number ({exc})") from exc
+    except FileNotFoundError as exc:
+        raise ConfigError(f"waypoint file not found: {path}") from exc
+    except OSError as exc:
+        raise ConfigError(f"waypoint file {path} unreadable: {exc}") from exc
+    data = np.asarray(rows, dtype=float).reshape(-1, 4)
+    if data.shape[0] < 2:
+        raise ConfigError(f"waypoint file {path}: need at least 2 rows, got {data.shape[0]}")
+    if not np.isfinite(data).all():
+        raise ConfigError(f"waypoint file {path}: NaN or Inf values")
+    if not (np.diff(data[:, 0]) > 0).all():
+        raise ConfigError(f"waypoint file {path}: t_s must be strictly increasing")
+    return data[:, 0], data[:, 1:4]
+
+
+class Waypoints(Trajectory):
+    def __init__(self, params: TrajectoryParams, center_pose: np.ndarray) -> None:
+        super().__init__(params, center_pose)
+        t, pos = read_waypoints(params.csv_path)
+        if not params.csv_relative:
+            # Absolute positions: express them as offsets from the base point.
+            pos = pos - self._base[:3]
+        self._t0, self._t1 = float(t[0]), float(t[-1])
+        self._spline = CubicSpline(t, pos, axis=0, bc_type="clamped")
+        self._dspline = self._spline.derivative()
+
+    def _planar(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        if t_s <= self._t0:
+            return np.asarray(self._spline(self._t0)), np.zeros(3)
+        if t_s >= self._t1:
+            return np.asarray(self._spline(self._t1)), np.zeros(3)
+        return np.asarray(self._spline(t_s)), np.asarray(self._dspline(t_s))
+
+
+_CLASSES = {
+    "spiral_circle": SpiralCircle,
+    "figure_eight": FigureEight,
+    "lissajous": Lissajous,
+    "waypoints": Waypoints,
+    "hold": Hold,
+}
+
+
+def make_trajectory(params: TrajectoryParams, center_pose: ArrayLike) -> Trajectory:
+    """The trajectory named ``params.name`` around ``center_pose`` (6,) = [position m, rotation vector rad]."""
+    if params.name not in _CLASSES:
+        raise ConfigError(f"trajectory.name {params.name!r} unknown; valid: {', '.join(TRAJECTORY_NAMES)}")
+    center = np.asarray(center_pose, dtype=float).copy()
+    if center.shape != (6,) or not np.isfinite(center).all():
+        raise ConfigError(f"center_pose must be a finite (6,) vector, got {center_pose!r}")
+    return _CLASSES[params.name](params, center)

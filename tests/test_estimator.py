@@ -1,0 +1,157 @@
+"""InputEstimator: converges to the inverse of a known static h; the documented Euler bound holds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.config import build
+from common.errors import ConfigError, InputError, NumericalError
+from services.controller.estimator import EstimatorParams, InputEstimator
+from services.controller.sindy import SindyModel, feature_names
+
+DT = 0.02
+LOWER, UPPER = -np.ones(6), np.ones(6)
+
+
+def static_model(b1: np.ndarray, quad: float = 0.03) -> SindyModel:
+    """h(u) = B1 u + g(u), no state dependence (x_dot = h(u))."""
+    names = feature_names(6, 6)
+    col = {n: i for i, n in enumerate(names)}
+    xi = np.zeros((6, len(names)))
+    for i in range(6):
+        for j in range(6):
+            xi[i, col[f"u{j}"]] = b1[i, j]
+    xi[0, col["u0^2"]] = quad
+    xi[1, col["u1 u2"]] = -quad
+    xi[4, col["u3 u5"]] = quad
+    return SindyModel(xi)
+
+
+B1 = 0.1 * np.eye(6) + np.random.default_rng(5).uniform(-0.02, 0.02, (6, 6))
+
+
+class TanhMap:
+    """A non-polynomial static map h(u) = W tanh(u) with an analytic inverse."""
+
+    n_x = 6
+    n_u = 6
+
+    def __init__(self, w: np.ndarray):
+        self.w = w
+
+    def h_and_jacobian_u(self, x, u):
+        return self.w @ np.tanh(u), self.w * (1.0 - np.tanh(u) ** 2)[None, :]
+
+
+def iterate(est: InputEstimator, v: np.ndarray, u0: np.ndarray, n: int) -> np.ndarray:
+    u = u0
+    for _ in range(n):
+        u = est.step(np.zeros(6), u, v, DT)
+    return u
+
+
+@pytest.mark.parametrize("method, gamma", [("dls", 20.0), ("transpose", 4000.0)])
+def test_converges_to_the_inverse_of_a_static_map(method, gamma):
+    model = static_model(B1)
+    est = InputEstimator(EstimatorParams(gamma=gamma, method=method, damping_mu=1e-3), model, LOWER, UPPER)
+    u_star = np.array([0.3, -0.2, 0.5, 0.1, -0.6, 0.25])
+    v = model.h(np.zeros(6), u_star)
+    assert est.stability_number(np.zeros(6), u_star, DT) < 2.0
+    u = iterate(est, v, np.zeros(6), 400)
+    np.testing.assert_allclose(u, u_star, atol=1e-6)
+    np.testing.assert_allclose(model.h(np.zeros(6), u), v, atol=1e-9)
+
+
+def test_dls_converges_at_rate_gamma():
+    """With mu -> 0 and full-rank J the residual shrinks by (1 - dt gamma) per step near u*."""
+    model = static_model(B1, quad=0.0)  # linear: the contraction factor is exact
+    gamma = 10.0
+    est = InputEstimator(EstimatorParams(gamma=gamma, damping_mu=0.0), model, LOWER, UPPER)
+    v = model.h(np.zeros(6), np.full(6, 0.1))
+    u = np.zeros(6)
+    r0 = np.linalg.norm(v - model.h(np.zeros(6), u))
+    for _ in range(10):
+        u = est.step(np.zeros(6), u, v, DT)
+    r10 = np.linalg.norm(v - model.h(np.zeros(6), u))
+    assert r10 / r0 == pytest.approx((1 - DT * gamma) ** 10, rel=1e-9)
+
+
+def test_non_polynomial_map():
+    w = 0.1 * np.eye(6) + 0.01
+    est = InputEstimator(EstimatorParams(gamma=20.0), TanhMap(w), LOWER, UPPER)
+    u_star = np.array([0.4, -0.3, 0.2, 0.0, -0.5, 0.6])
+    v = w @ np.tanh(u_star)
+    u = iterate(est, v, np.zeros(6), 300)
+    np.testing.assert_allclose(u, np.arctanh(np.linalg.solve(w, v)), atol=1e-6)
+
+
+def test_euler_stability_bound_for_the_transpose_method():
+    """Linear h = B1 u: dt gamma s_max^2 is the documented number; < 2 converges, > 2 diverges."""
+    model = static_model(B1, quad=0.0)
+    s_max = np.linalg.svd(B1, compute_uv=False).max()
+    u_star = np.full(6, 0.05)
+    v = model.h(np.zeros(6), u_star)
+    wide = (-1e6 * np.ones(6), 1e6 * np.ones(6))  # no projection in the way
+    for ratio, converges in ((1.9, True), (2.1, False)):
+        gamma = ratio / (DT * s_max**2)
+        est = InputEstimator(EstimatorParams(gamma=gamma, method="transpose"), model, *wide)
+        assert est.stability_number(np.zeros(6), u_star, DT) == pytest.approx(ratio, rel=1e-9)
+        u = iterate(est, v, np.zeros(6), 2000)
+        err = np.abs(u - u_star).max()
+        assert (err < 1e-6) if converges else (err > 1.0), (ratio, err)
+
+
+def test_dls_scalar_gamma_bound_is_dt_gamma():
+    model = static_model(B1)
+    est = InputEstimator(EstimatorParams(gamma=30.0, damping_mu=0.0), model, LOWER, UPPER)
+    assert est.stability_number(np.zeros(6), np.full(6, 0.2), DT) == pytest.approx(DT * 30.0, rel=1e-9)
+
+
+def test_projection_onto_limits():
+    model = static_model(B1)
+    est = InputEstimator(EstimatorParams(gamma=20.0), model, LOWER, UPPER)
+    v = model.h(np.zeros(6), np.full(6, 3.0))  # needs u outside the limits
+    u = np.zeros(6)
+    for _ in range(300):
+        u = est.step(np.zeros(6), u, v, DT)
+        assert (u >= LOWER).all() and (u <= UPPER).all()
+    assert np.isclose(np.abs(u), 1.0).any()
+
+
+def test_singular_jacobian():
+    b1 = B1.copy()
+    b1[:, 2] = 0.0  # servo 2 has no effect
+    model = static_model(b1, quad=0.0)
+    est = InputEstimator(EstimatorParams(gamma=20.0, damping_mu=0.01), model, LOWER, UPPER)
+    u = iterate(est, np.full(6, 0.05), np.zeros(6), 50)
+    assert np.isfinite(u).all() and u[2] == 0.0
+    undamped = InputEstimator(EstimatorParams(gamma=20.0, damping_mu=0.0), static_model(np.zeros((6, 6)), 0.0),
+                              LOWER, UPPER)
+    with pytest.raises(NumericalError):
+        undamped.step(np.zeros(6), np.zeros(6), np.ones(6), DT)
+
+
+def test_bad_input():
+    est = InputEstimator(EstimatorParams(), static_model(B1), LOWER, UPPER)
+    with pytest.raises(InputError):
+        est.step(np.zeros(6), np.zeros(6), np.array([0, 0, np.nan, 0, 0, 0]), DT)
+    with pytest.raises(InputError):
+        est.step(np.zeros(6), np.zeros(5), np.zeros(6), DT)
+    with pytest.raises(InputError):
+        est.step(np.zeros(6), np.zeros(6), np.zeros(6), -DT)
+
+
+def test_params():
+    assert EstimatorParams(gamma=5).gamma == (5.0,)
+    assert build(EstimatorParams, {"gamma": [1, 2, 3, 4, 5, 6], "method": "transpose"}).gamma == (1, 2, 3, 4, 5, 6)
+    with pytest.raises(ConfigError, match="valid: dls, transpose"):
+        EstimatorParams(method="pinv")
+    with pytest.raises(ConfigError):
+        EstimatorParams(gamma=(1.0, float("nan")))
+    with pytest.raises(ConfigError):
+        EstimatorParams(damping_mu=-1.0)
+    with pytest.raises(ConfigError, match="need 1 or 6"):
+        InputEstimator(EstimatorParams(gamma=(1.0, 2.0)), static_model(B1), LOWER, UPPER)
+    with pytest.raises(ConfigError):
+        InputEstimator(EstimatorParams(), static_model(B1), UPPER, LOWER)
