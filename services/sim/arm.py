@@ -1,0 +1,699 @@
+"""The simulated two-module cable-driven soft arm (the plant), a pure object.
+
+Model (reference ``arm-and-controller.md``, "Dynamics"): lumped PCC dynamics in q in R^6
+(``(dx, dy, dL)`` per module, see :mod:`services.sim.kinematics`)
+
+    M(q) q_ddot + C(q, q_dot) q_dot + D q_dot + K q + G(q) = -A^T T
+
+- three point masses: module 1 at its arc midpoint, module 2 at its arc midpoint, the sensor at the
+  tip; ``M = sum_j m_j J_j^T J_j + m_floor I`` (J_j the Jacobian of mass point j), and the matching
+  Coriolis/centrifugal term ``C q_dot = sum_j m_j J_j^T (d2 p_j / dt2 at q_ddot = 0)`` so the model is
+  the exact Lagrangian of the lumped masses (energy is conserved without damping);
+- ``K = blkdiag(k_b, k_b, k_a)`` per module, ``k_b = k_theta / d^2``;
+- ``G = -sum_j m_j J_j^T g``;
+- cable paths ``path = path0 + A q`` (block lower-triangular A: module-2 cables run through module 1),
+  unilateral tensions ``T_i = max(0, k_c s_i + c_c s_dot_i)`` while the stretch
+  ``s_i = path_i - free_i > 0``, else 0, with ``free_i = l_i0 - r_p u_i`` (servo angle u_i winds the
+  cable); ``l_i0`` is chosen so that the rest state at u = 0 carries exactly the pretension;
+- ``D = M0 Phi diag(2 zeta omega) Phi^T M0``: modal damping, the matrix form of ``2 zeta sqrt(K M)``
+  on the linearisation at rest (Phi the M0-normalised modes, omega their frequencies).
+
+Integration: semi-implicit Euler with ``substeps`` steps per tick (1 kHz by default): servo update,
+then ``q_dot += h q_ddot(q, q_dot)``, then ``q += h q_dot`` (symplectic only for constant M; here the
+undamped energy error is O(h), ~5 % of the oscillation energy over 2 s at 1 kHz, far below what
+zeta = 0.1 removes). Servos: first-order position lag (exact exponential step), rate and position limits.
+
+Timing (tick k is t_k = k dt): ``step(u_k)`` is called at tick k with the command computed from x_k.
+``applied_rad`` = u_k clipped to the servo limits; it enters a FIFO and is the servo *target* during
+[t_{k+D-1}, t_{k+D}); ``step`` integrates [t_k, t_{k+1}) and returns x_{k+1}. So a command change at
+tick k first changes the returned pose x_{k+D} (D = ``delay_ticks``), never earlier.
+
+Randomness (parameter jitter at ``reset``, servo noise, tracker noise and drift) comes from one
+``numpy.random.Generator`` seeded by ``seed``; ``reset()`` re-creates it, so every reset replays the
+same run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numba import njit
+
+from common.errors import ConfigError, InputError, NumericalError
+from services.sim import kinematics as kin
+
+# ----------------------------------------------------------------------------------------------
+# Parameters
+
+
+@dataclass(frozen=True)
+class ArmParams:
+    """Physical and simulation parameters of the arm.
+
+    Defaults are the reference's ("Dynamics") except two calibrated ones: ``cable_stiffness_n_per_m``
+    2000 (reference ~5000) and ``bending_stiffness_nm_per_rad`` 0.6 (reference ~1). Taut pretensioned
+    cables add k_c d^2 to the bending stiffness, so with 5000 N/m the first bending mode was 3.8 Hz,
+    outside the 1.5-3 Hz the reference asks for; 2000 / 0.6 give 2.65 Hz at rest (2.3 Hz at large,
+    partly slack, amplitudes) and let the tip hold its rest orientation on a 5 cm circle at mid height
+    with every cable taut. ``servo_upper_rad`` = 2 pi (one horn turn) puts mid height 26 mm above rest.
+    """
+
+    # geometry (per module; both modules identical)
+    length0_m: float = 0.20
+    cable_radius_m: float = 0.02
+    sensor_offset_m: float = 0.01
+    # lumped masses: module 1 and 2 at their arc midpoints, sensor at the tip
+    module1_mass_kg: float = 0.35
+    module2_mass_kg: float = 0.25
+    sensor_mass_kg: float = 0.01
+    inertia_floor_kg: float = 1e-3  # small constant added to M(q) (rotary inertia not modelled)
+    # elasticity and damping
+    bending_stiffness_nm_per_rad: float = 0.6  # k_theta; k_b = k_theta / d^2 (calibrated, see notes)
+    axial_stiffness_n_per_m: float = 5000.0
+    damping_ratio: float = 0.1
+    cable_stiffness_n_per_m: float = 2000.0  # cable + sheath + pulley compliance (calibrated)
+    cable_damping_ns_per_m: float = 0.0
+    pretension_n: float = 2.0
+    pulley_radius_m: float = 0.010
+    gravity_m_per_s2: float = 9.81
+    # mount: base frame in the world; rotation pi about x hangs the arm along -z
+    mount_position_m: tuple[float, ...] = (0.0, 0.0, 0.0)
+    mount_rotvec_rad: tuple[float, ...] = (math.pi, 0.0, 0.0)
+    # servos (same limits for all six)
+    servo_tau_s: float = 0.030
+    servo_rate_rad_per_s: float = 4.8
+    servo_lower_rad: float = 0.0
+    servo_upper_rad: float = 2.0 * math.pi  # one turn of the horn
+    servo_noise_rad: float = 0.001  # Gaussian, redrawn each tick, on the winding angle (encoder/deadband)
+    # timing
+    delay_ticks: int = 7
+    dt_s: float = 0.02
+    substeps: int = 20
+    # tracker
+    tracker_noise_position_m: float = 0.0005
+    tracker_noise_angle_rad: float = 0.25 * math.pi / 180.0
+    tracker_drift_m_per_sqrt_s: float = 0.0  # random walk of the position offset
+    # per-run relative perturbation (std) of masses, stiffnesses, pretension, pulley radii, zeta
+    param_jitter: float = 0.03
+
+    def __post_init__(self) -> None:
+        positive = (
+            "length0_m", "cable_radius_m", "module1_mass_kg", "module2_mass_kg", "inertia_floor_kg",
+            "bending_stiffness_nm_per_rad", "axial_stiffness_n_per_m", "cable_stiffness_n_per_m",
+            "pretension_n", "pulley_radius_m", "servo_tau_s", "servo_rate_rad_per_s", "dt_s",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ConfigError(f"ArmParams.{name} must be a finite number > 0, got {value!r}")
+        non_negative = (
+            "sensor_offset_m", "sensor_mass_kg", "cable_damping_ns_per_m", "gravity_m_per_s2",
+            "servo_noise_rad", "tracker_noise_position_m", "tracker_noise_angle_rad",
+            "tracker_drift_m_per_sqrt_s",
+        )
+        for name in non_negative:
+            value = getattr(self, name)
+            if not (value >= 0 and math.isfinite(value)):
+                raise ConfigError(f"ArmParams.{name} must be a finite number >= 0, got {value!r}")
+        if not 0.0 <= self.damping_ratio < 1.0:
+            raise ConfigError(f"ArmParams.damping_ratio must be in [0, 1), got {self.damping_ratio!r}")
+        if not 0.0 <= self.param_jitter <= 0.2:
+            raise ConfigError(f"ArmParams.param_jitter must be in [0, 0.2], got {self.param_jitter!r}")
+        if not (math.isfinite(self.servo_lower_rad) and math.isfinite(self.servo_upper_rad)
+                and self.servo_upper_rad > self.servo_lower_rad):
+            raise ConfigError(
+                f"ArmParams.servo_upper_rad ({self.servo_upper_rad!r}) must be finite and above "
+                f"servo_lower_rad ({self.servo_lower_rad!r})")
+        for name in ("delay_ticks", "substeps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not value >= 1:
+                raise ConfigError(f"ArmParams.{name} must be an integer >= 1, got {value!r}")
+        for name in ("mount_position_m", "mount_rotvec_rad"):
+            value = getattr(self, name)
+            if len(value) != 3 or not all(math.isfinite(v) for v in value):
+                raise ConfigError(f"ArmParams.{name} must be 3 finite numbers, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ArmStep:
+    """Result of one tick: measured pose x_{k+1}, its noise-free value, and the accepted command u_k."""
+
+    pose: np.ndarray  # (6,) measured [position_m, rotvec_rad], world frame
+    true_pose: np.ndarray  # (6,) noise-free pose
+    applied_rad: np.ndarray  # (6,) command clipped to the servo limits
+
+
+# ----------------------------------------------------------------------------------------------
+# numba kernels (hot path)
+
+
+@njit(cache=True)
+def _mass_points(q, qd, length0, radius, sensor_offset, c1s, c2s, P, R, dP, dR, ddP, ddR, pts, J, hq):
+    """Base-frame positions ``pts`` (3, 3), Jacobians ``J`` (3, 3, 6) and velocity-quadratic
+    accelerations ``hq`` (3, 3) (= d2p/dt2 with q_ddot = 0) of the three mass points.
+
+    Module evaluations e: 0 = module 1 at s = 1/2, 1 = module 1 at s = 1, 2 = module 2 at s = 1/2,
+    3 = module 2 at s = 1. A point p1 + R1 s(q2) has J = [dp1 + dR1 s | R1 ds] and
+    h = ddp1 + ddR1 s + 2 dR1[v] ds[v] + R1 dds (v: derivative along q_dot).
+    """
+    kin._module_eval(q[0], q[1], q[2], qd[0], qd[1], qd[2], length0, radius, 0.5, c1s, c2s, 0,
+                     P, R, dP, dR, ddP, ddR)
+    kin._module_eval(q[0], q[1], q[2], qd[0], qd[1], qd[2], length0, radius, 1.0, c1s, c2s, 1,
+                     P, R, dP, dR, ddP, ddR)
+    kin._module_eval(q[3], q[4], q[5], qd[3], qd[4], qd[5], length0, radius, 0.5, c1s, c2s, 2,
+                     P, R, dP, dR, ddP, ddR)
+    kin._module_eval(q[3], q[4], q[5], qd[3], qd[4], qd[5], length0, radius, 1.0, c1s, c2s, 3,
+                     P, R, dP, dR, ddP, ddR)
+    # point 0: module-1 midpoint, depends on q1 only
+    for i in range(3):
+        pts[0, i] = P[0, i]
+        hq[0, i] = ddP[0, i]
+        for k in range(3):
+            J[0, i, k] = dP[0, k, i]
+            J[0, i, 3 + k] = 0.0
+    # point 1: module-2 midpoint (s = P[2]); point 2: sensor (s = P[3] + R[3] e_z offset)
+    for j in range(1, 3):
+        e = j + 1
+        off = 0.0 if j == 1 else sensor_offset
+        s0 = P[e, 0] + R[e, 0, 2] * off
+        s1 = P[e, 1] + R[e, 1, 2] * off
+        s2 = P[e, 2] + R[e, 2, 2] * off
+        # ds along q_dot and dds (second derivative along q_dot) of the in-module-2 point
+        v0 = dP[e, 3, 0] + dR[e, 3, 0, 2] * off
+        v1 = dP[e, 3, 1] + dR[e, 3, 1, 2] * off
+        v2 = dP[e, 3, 2] + dR[e, 3, 2, 2] * off
+        w0 = ddP[e, 0] + ddR[e, 0, 2] * off
+        w1 = ddP[e, 1] + ddR[e, 1, 2] * off
+        w2 = ddP[e, 2] + ddR[e, 2, 2] * off
+        for i in range(3):
+            pts[j, i] = P[1, i] + R[1, i, 0] * s0 + R[1, i, 1] * s1 + R[1, i, 2] * s2
+            hq[j, i] = (ddP[1, i] + ddR[1, i, 0] * s0 + ddR[1, i, 1] * s1 + ddR[1, i, 2] * s2
+                        + 2.0 * (dR[1, 3, i, 0] * v0 + dR[1, 3, i, 1] * v1 + dR[1, 3, i, 2] * v2)
+                        + R[1, i, 0] * w0 + R[1, i, 1] * w1 + R[1, i, 2] * w2)
+            for k in range(3):
+                J[j, i, k] = dP[1, k, i] + dR[1, k, i, 0] * s0 + dR[1, k, i, 1] * s1 + dR[1, k, i, 2] * s2
+                c_2 = 0.0
+                for m in range(3):
+                    c_2 += R[1, i, m] * (dP[e, k, m] + dR[e, k, m, 2] * off)
+                J[j, i, 3 + k] = c_2
+
+
+@njit(cache=True)
+def _cable_tension(q, qd, wind, wind_rate, A, path0, free0, rp, kc, cc, T):
+    """T_i = max(0, k_c s_i + c_c s_dot_i) if s_i > 0 else 0, s_i = path0_i + (A q)_i - (free0_i - r_p u_i)."""
+    for i in range(6):
+        stretch = path0[i] - free0[i] + rp[i] * wind[i]
+        rate = rp[i] * wind_rate[i]
+        for k in range(6):
+            stretch += A[i, k] * q[k]
+            rate += A[i, k] * qd[k]
+        if stretch > 0.0:
+            t = kc[i] * stretch + cc[i] * rate
+            T[i] = t if t > 0.0 else 0.0
+        else:
+            T[i] = 0.0
+
+
+@njit(cache=True)
+def _cholesky_solve(M, b, L, x):
+    """Solve M x = b for symmetric positive definite 6x6 M (Cholesky, M = L L^T)."""
+    n = M.shape[0]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = M[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                L[i, i] = math.sqrt(acc) if acc > 0.0 else math.nan
+            else:
+                L[i, j] = acc / L[j, j]
+    for i in range(n):
+        acc = b[i]
+        for k in range(i):
+            acc -= L[i, k] * x[k]
+        x[i] = acc / L[i, i]
+    for i in range(n - 1, -1, -1):
+        acc = x[i]
+        for k in range(i + 1, n):
+            acc -= L[k, i] * x[k]
+        x[i] = acc / L[i, i]
+
+
+@njit(cache=True)
+def _mass_matrix(J, masses, floor, M):
+    """M = m_floor I + sum_j m_j J_j^T J_j (symmetric: lower triangle computed, then mirrored)."""
+    for a in range(6):
+        for b in range(a + 1):
+            acc = floor if a == b else 0.0
+            for j in range(3):
+                for i in range(3):
+                    acc += masses[j] * J[j, i, a] * J[j, i, b]
+            M[a, b] = acc
+            M[b, a] = acc
+
+
+@njit(cache=True)
+def _accelerations(q, qd, wind, wind_rate, geo, masses, g_base, k_diag, Dmat, A, path0, free0, rp, kc, cc,
+                   c1s, c2s, work, qdd, T):
+    """q_ddot = M^-1 (-K q - D q_dot - A^T T + sum_j m_j J_j^T (g - h_j)) at (q, q_dot, u).
+
+    ``geo`` = (L0, d, sensor offset, inertia floor); ``work`` = preallocated scratch arrays.
+    """
+    P, R, dP, dR, ddP, ddR, pts, J, hq, M, rhs, Lc = work
+    _mass_points(q, qd, geo[0], geo[1], geo[2], c1s, c2s, P, R, dP, dR, ddP, ddR, pts, J, hq)
+    _mass_matrix(J, masses, geo[3], M)
+    _cable_tension(q, qd, wind, wind_rate, A, path0, free0, rp, kc, cc, T)
+    for a in range(6):
+        acc = -k_diag[a] * q[a]
+        for b in range(6):
+            acc -= Dmat[a, b] * qd[b] + A[b, a] * T[b]
+        for j in range(3):
+            for i in range(3):
+                acc += masses[j] * J[j, i, a] * (g_base[i] - hq[j, i])
+        rhs[a] = acc
+    _cholesky_solve(M, rhs, Lc, qdd)
+
+
+@njit(cache=True)
+def _make_work():
+    return (np.zeros((4, 3)), np.zeros((4, 3, 3)), np.zeros((4, 4, 3)), np.zeros((4, 4, 3, 3)),
+            np.zeros((4, 3)), np.zeros((4, 3, 3)), np.zeros((3, 3)), np.zeros((3, 3, 6)), np.zeros((3, 3)),
+            np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6)))
+
+
+@njit(cache=True)
+def _measure(true_pose, position_noise, angle_noise, out):
+    """Measured pose: p + noise; R_meas = exp([angle_noise]x) R_true, as a rotation vector."""
+    Rt = np.empty((3, 3))
+    Rn = np.empty((3, 3))
+    kin._rotvec_to_matrix(true_pose[3:6], Rt)
+    kin._rotvec_to_matrix(angle_noise, Rn)
+    rv = np.empty(3)
+    kin._matrix_to_rotvec(Rn @ Rt, rv)
+    for i in range(3):
+        out[i] = true_pose[i] + position_noise[i]
+        out[3 + i] = rv[i]
+
+
+@njit(cache=True)
+def _advance_tick(q, qd, servo, target, wind_noise, n_sub, h, alpha, max_step, lower, upper,
+                  geo, masses, g_base, k_diag, Dmat, A, path0, free0, rp, kc, cc, c1s, c2s, T):
+    """Integrate one tick in place: n_sub semi-implicit Euler substeps of length h.
+
+    Servo (per substep): u += clip(alpha (target - u), -rate h, rate h), alpha = 1 - exp(-h / tau),
+    clipped to [lower, upper]; cable winding = u + wind_noise (noise held over the tick).
+    Arm: q_dot += h q_ddot(q, q_dot, u); q += h q_dot.
+    """
+    work = _make_work()
+    qdd = np.zeros(6)
+    wind = np.zeros(6)
+    wind_rate = np.zeros(6)
+    for _ in range(n_sub):
+        for i in range(6):
+            delta = alpha * (target[i] - servo[i])
+            if delta > max_step:
+                delta = max_step
+            elif delta < -max_step:
+                delta = -max_step
+            new = servo[i] + delta
+            if new > upper[i]:
+                new = upper[i]
+            elif new < lower[i]:
+                new = lower[i]
+            wind_rate[i] = (new - servo[i]) / h
+            servo[i] = new
+            wind[i] = new + wind_noise[i]
+        _accelerations(q, qd, wind, wind_rate, geo, masses, g_base, k_diag, Dmat, A, path0, free0, rp, kc, cc,
+                       c1s, c2s, work, qdd, T)
+        for i in range(6):
+            qd[i] += h * qdd[i]
+            q[i] += h * qd[i]
+
+
+@njit(cache=True)
+def _all_finite(x):
+    for v in x:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _tick(command, applied, fifo, fifo_index, q, qd, servo, z, drift, n_sub, scal, vec6, mats, masses, g_base,
+          base_R, base_p, c1s, c2s, T, true_pose, pose):
+    """One tick k (arguments packed to keep the call cheap); returns the next FIFO index, or -1 if
+    the arm state became non-finite.
+
+    applied = clip(command, lower, upper) enters fifo[fifo_index]; the servo target for
+    [t_k, t_{k+1}) is the entry written D - 1 ticks ago, fifo[(fifo_index + 1) % D]. Then integrate
+    (``_advance_tick``) and write x_{k+1}: ``true_pose`` and the measured ``pose``.
+    z (15,) standard normals: [0:6] servo noise, [6:9] drift increment, [9:12] position noise,
+    [12:15] angle noise; drift += s_drift z[6:9]; pose = measured(true, drift + s_pos z[9:12], s_ang z[12:15]).
+
+    scal = (h, alpha, max_step, L0, d, sensor offset, inertia floor, s_servo, s_drift, s_pos, s_ang);
+    vec6 rows = (k_diag, path0, free0, r_p, k_c, c_c, lower, upper); mats = (D, A).
+    """
+    lower = vec6[6]
+    upper = vec6[7]
+    n_fifo = fifo.shape[0]
+    for i in range(6):
+        applied[i] = min(max(command[i], lower[i]), upper[i])
+        fifo[fifo_index, i] = applied[i]
+    target = fifo[(fifo_index + 1) % n_fifo].copy()
+    wind_noise = scal[7] * z[0:6]
+    _advance_tick(q, qd, servo, target, wind_noise, n_sub, scal[0], scal[1], scal[2], lower, upper, scal[3:7],
+                  masses, g_base, vec6[0], mats[0], mats[1], vec6[1], vec6[2], vec6[3], vec6[4], vec6[5],
+                  c1s, c2s, T)
+    if not (_all_finite(q) and _all_finite(qd)):
+        return -1
+    for i in range(3):
+        drift[i] += scal[8] * z[6 + i]
+    kin._tip_pose(q, scal[3], scal[4], scal[5], base_R, base_p, c1s, c2s, true_pose)
+    _measure(true_pose, drift + scal[9] * z[9:12], scal[10] * z[12:15], pose)
+    return (fifo_index + 1) % n_fifo
+
+
+@njit(cache=True)
+def _static_terms(q, wind, geo, masses, g_base, k_diag, A, path0, free0, rp, kc, fixed_tension, use_fixed,
+                  c1s, c2s, grad):
+    """Potential V(q; u) and its gradient dV/dq (the static generalised force, sign flipped).
+
+    V = 1/2 sum k q^2 - sum_j m_j g . p_j + sum_i V_i, V_i = 1/2 k_c max(0, s_i)^2 (or, with
+    ``use_fixed``, T_i path_i: a constant tension, used to find the rest state).
+    """
+    work = _make_work()
+    P, R, dP, dR, ddP, ddR, pts, J, hq, M, rhs, Lc = work
+    zero = np.zeros(6)
+    _mass_points(q, zero, geo[0], geo[1], geo[2], c1s, c2s, P, R, dP, dR, ddP, ddR, pts, J, hq)
+    V = 0.0
+    for a in range(6):
+        V += 0.5 * k_diag[a] * q[a] * q[a]
+        grad[a] = k_diag[a] * q[a]
+    for j in range(3):
+        for i in range(3):
+            V -= masses[j] * g_base[i] * pts[j, i]
+            for a in range(6):
+                grad[a] -= masses[j] * g_base[i] * J[j, i, a]
+    for i in range(6):
+        path = path0[i]
+        for k in range(6):
+            path += A[i, k] * q[k]
+        if use_fixed:
+            t = fixed_tension[i]
+            V += t * path
+        else:
+            stretch = path - free0[i] + rp[i] * wind[i]
+            t = kc[i] * stretch if stretch > 0.0 else 0.0
+            V += 0.5 * t * stretch if stretch > 0.0 else 0.0
+        for a in range(6):
+            grad[a] += A[i, a] * t
+    return V
+
+
+# ----------------------------------------------------------------------------------------------
+# The arm
+
+
+_N_JITTER = 26  # normals drawn at reset (always, so the noise streams do not depend on param_jitter)
+_N_TICK_NOISE = 15  # per tick: 6 servo, 3 drift, 3 position, 3 angle
+
+
+class Arm:
+    """Simulated two-module soft arm: six servo commands in, a noisy 6-D tip pose out, 50 Hz.
+
+    ``step(u_k)`` reads the command computed at tick k from x_k and returns x_{k+1}; the command
+    reaches the servo targets during [t_{k+D-1}, t_{k+D}) (see the module docstring).
+    """
+
+    n_servos = 6
+
+    def __init__(self, params: ArmParams = ArmParams(), seed: int = 0) -> None:  # noqa: B008 (frozen)
+        if not isinstance(params, ArmParams):
+            raise ConfigError(f"params must be ArmParams, got {type(params).__name__}")
+        self.params = params
+        self.seed = int(seed)
+        self.servo_lower_rad = np.full(6, params.servo_lower_rad)
+        self.servo_upper_rad = np.full(6, params.servo_upper_rad)
+        self.dt_s = params.dt_s
+        self.delay_ticks = params.delay_ticks
+        self._base_T = kin.base_transform(np.array(params.mount_position_m), np.array(params.mount_rotvec_rad))
+        self._base_R = np.ascontiguousarray(self._base_T[:3, :3])
+        self._base_p = np.ascontiguousarray(self._base_T[:3, 3])
+        self._sigma = np.array([params.servo_noise_rad, params.tracker_drift_m_per_sqrt_s * math.sqrt(params.dt_s),
+                                params.tracker_noise_position_m, params.tracker_noise_angle_rad])
+        self._h = params.dt_s / params.substeps
+        self._alpha = -math.expm1(-self._h / params.servo_tau_s)
+        self._max_step = params.servo_rate_rad_per_s * self._h
+        self._A = kin.actuation_matrix()
+        L0 = params.length0_m
+        self._path0 = np.concatenate([np.full(3, L0), np.full(3, 2.0 * L0)])
+        self._geo = np.array([L0, params.cable_radius_m, params.sensor_offset_m, params.inertia_floor_kg])
+        g_world = np.array([0.0, 0.0, -params.gravity_m_per_s2])
+        self._g_base = self._base_T[:3, :3].T @ g_world  # the dynamics run in the base frame
+        self.reset()
+
+    # -- state ---------------------------------------------------------------------------------
+
+    def reset(self) -> np.ndarray:
+        """Start a run: re-seed, draw the per-run parameters, place the arm at its static rest with
+        u = 0 (cables at their pretension), empty the delay FIFO (zeros) and return x_0 (measured)."""
+        p = self.params
+        self._rng = np.random.default_rng(self.seed)
+        z = np.clip(self._rng.standard_normal(_N_JITTER), -3.0, 3.0)
+        f = 1.0 + p.param_jitter * z
+        self._masses = np.array([p.module1_mass_kg, p.module2_mass_kg, p.sensor_mass_kg]) * f[0:3]
+        k_b = p.bending_stiffness_nm_per_rad / p.cable_radius_m**2 * f[3:5]
+        k_a = p.axial_stiffness_n_per_m * f[5:7]
+        self._k_diag = np.array([k_b[0], k_b[0], k_a[0], k_b[1], k_b[1], k_a[1]])
+        self._kc = p.cable_stiffness_n_per_m * f[7:13]
+        self._rp = p.pulley_radius_m * f[13:19]
+        self._pretension = p.pretension_n * f[19:25]
+        self._zeta = min(p.damping_ratio * f[25], 0.99)
+        self._cc = np.full(6, p.cable_damping_ns_per_m)
+        self._free0 = np.zeros(6)
+        self._D = np.zeros((6, 6))
+
+        q_rest = self._newton_static(np.zeros(6), np.zeros(6), fixed=True)
+        # l_i0 so that the stretch at rest is T_pre / k_c
+        self._free0 = self._path0 + self._A @ q_rest - self._pretension / self._kc
+        m0 = self.mass_matrix(q_rest)
+        k_lin = self._static_hessian(q_rest, np.zeros(6))
+        omega2, phi = scipy.linalg.eigh(k_lin, m0)
+        if not np.all(omega2 > 0):
+            raise NumericalError(f"rest state is not stable: eigenvalues {omega2}")
+        omega = np.sqrt(omega2)
+        self._D = m0 @ phi @ np.diag(2.0 * self._zeta * omega) @ phi.T @ m0
+        self.modal_frequencies_hz = omega / (2.0 * np.pi)
+        self.modal_shapes = phi
+        # semi-implicit Euler with damping 2 zeta w is stable for (w h)^2 + 4 zeta w h < 4; keep a 2x margin
+        wh = omega[-1] * self._h
+        if not wh * wh + 4.0 * self._zeta * wh < 2.0:
+            wh_max = -2.0 * self._zeta + math.sqrt(4.0 * self._zeta**2 + 2.0)
+            need = int(math.ceil(p.dt_s * omega[-1] / wh_max))
+            raise ConfigError(
+                f"ArmParams.substeps={p.substeps} is too few for the stiffest mode "
+                f"({self.modal_frequencies_hz[-1]:.0f} Hz); use about {need}")
+
+        # packed copies for the per-tick kernel (see ``_tick``)
+        self._scal = np.concatenate([[self._h, self._alpha, self._max_step], self._geo, self._sigma])
+        self._vec6 = np.vstack([self._k_diag, self._path0, self._free0, self._rp, self._kc, self._cc,
+                                self.servo_lower_rad, self.servo_upper_rad])
+        self._mats = np.stack([self._D, self._A])
+
+        self._q = q_rest.copy()
+        self._qd = np.zeros(6)
+        self._servo = np.zeros(6)
+        self._tension = np.zeros(6)
+        self._fifo = np.zeros((p.delay_ticks, 6))
+        self._fifo_index = 0
+        self._drift_m = np.zeros(3)
+        self.tick = 0
+        self.q_rest = q_rest.copy()
+        self.rest_pose = self._true_pose()
+        z = self._rng.standard_normal(6)
+        return self._measured(self.rest_pose, z[0:3], z[3:6])
+
+    def step(self, command_rad: np.ndarray) -> ArmStep:
+        """One 20 ms tick: accept u_k (clipped to the servo limits), integrate [t_k, t_{k+1}) with the
+        servo target = the command applied at tick k - D + 1, return x_{k+1}.
+
+        Raises InputError (state unchanged) for a wrong shape or a non-finite command.
+        """
+        try:
+            u = np.array(command_rad, dtype=float)  # a writable C copy: one numba specialisation
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"command_rad must be 6 numbers: {exc}") from exc
+        if u.shape != (6,):
+            raise InputError(f"command_rad must have shape (6,), got {u.shape}")
+        if not _all_finite(u):
+            raise InputError(f"command_rad must be finite, got {u}")
+        z = self._rng.standard_normal(_N_TICK_NOISE)
+        applied = np.empty(6)
+        true_pose = np.empty(6)
+        pose = np.empty(6)
+        index = _tick(u, applied, self._fifo, self._fifo_index, self._q, self._qd, self._servo, z, self._drift_m,
+                      self.params.substeps, self._scal, self._vec6, self._mats, self._masses, self._g_base,
+                      self._base_R, self._base_p, kin._C1_SERIES, kin._C2_SERIES, self._tension, true_pose, pose)
+        if index < 0:
+            raise NumericalError(f"arm state became non-finite at tick {self.tick}")
+        self._fifo_index = index
+        self.tick += 1
+        applied.flags.writeable = False
+        true_pose.flags.writeable = False
+        pose.flags.writeable = False
+        return ArmStep(pose=pose, true_pose=true_pose, applied_rad=applied)
+
+    # -- views and analysis -------------------------------------------------------------------
+
+    @property
+    def q(self) -> np.ndarray:
+        """Configuration (dx1, dy1, dL1, dx2, dy2, dL2) in m (copy)."""
+        return self._q.copy()
+
+    @property
+    def q_dot(self) -> np.ndarray:
+        """Configuration velocity in m/s (copy)."""
+        return self._qd.copy()
+
+    @property
+    def servo_rad(self) -> np.ndarray:
+        """Servo positions (the lagged, rate-limited state, without the servo noise), rad (copy)."""
+        return self._servo.copy()
+
+    @property
+    def tension_n(self) -> np.ndarray:
+        """Cable tensions at the last substep, N (copy)."""
+        return self._tension.copy()
+
+    def set_configuration(self, q: np.ndarray, q_dot: np.ndarray | None = None) -> None:
+        """Place the arm at configuration q (m) with velocity q_dot (m/s, default 0); servos, FIFO,
+        noise and tick are unchanged (for free-response studies and tests)."""
+        qv = kin._vector(q, 6, "q")
+        qdv = np.zeros(6) if q_dot is None else kin._vector(q_dot, 6, "q_dot")
+        self._q[:] = qv
+        self._qd[:] = qdv
+
+    def backbone_m(self, points_per_module: int = 10) -> np.ndarray:
+        """(2n+1, 3) true backbone points in the world frame (base, then n per module)."""
+        return kin.backbone_points_m(self._q, self.params.length0_m, self.params.cable_radius_m,
+                                     points_per_module, self._base_T)
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """M(q) = m_floor I + sum_j m_j J_j^T J_j (6x6)."""
+        work = _make_work()
+        qv = kin._vector(q, 6, "q")
+        _mass_points(qv, np.zeros(6), self._geo[0], self._geo[1], self._geo[2], kin._C1_SERIES, kin._C2_SERIES,
+                     *work[:9])
+        M = np.empty((6, 6))
+        _mass_matrix(work[7], self._masses, self._geo[3], M)
+        return M
+
+    def cable_tensions_n(self, q: np.ndarray, wind_rad: np.ndarray) -> np.ndarray:
+        """Static cable tensions T_i = k_c max(0, path_i(q) - l_i0 + r_p u_i) at q with servos at u (N)."""
+        stretch = (self._path0 + self._A @ kin._vector(q, 6, "q") - self._free0
+                   + self._rp * kin._vector(wind_rad, 6, "wind_rad"))
+        return self._kc * np.maximum(stretch, 0.0)
+
+    def potential_j(self, q: np.ndarray, wind_rad: np.ndarray) -> float:
+        """Elastic + gravity + cable potential energy at q with the servos at ``wind_rad`` (J)."""
+        return self._static(kin._vector(q, 6, "q"), kin._vector(wind_rad, 6, "wind_rad"), fixed=False)[0]
+
+    def energy_j(self) -> float:
+        """Total mechanical energy 1/2 q_dot^T M q_dot + V(q; servo) of the current state (J)."""
+        M = self.mass_matrix(self._q)
+        return 0.5 * float(self._qd @ M @ self._qd) + self.potential_j(self._q, self._servo)
+
+    def dynamics(self, t: float, x: np.ndarray, u: np.ndarray, params: object = None) -> np.ndarray:
+        """python-control signature: x = [q, q_dot] (12,), u = servo angles (6,) held; returns x_dot.
+
+        Uses this run's realised parameters (``params`` is unused); no delay, no servo lag, no noise.
+        """
+        xv = kin._vector(x, 12, "x")
+        uv = kin._vector(u, 6, "u")
+        qdd = np.zeros(6)
+        T = np.zeros(6)
+        _accelerations(xv[:6].copy(), xv[6:].copy(), uv, np.zeros(6), self._geo, self._masses, self._g_base,
+                       self._k_diag, self._D, self._A, self._path0, self._free0, self._rp, self._kc, self._cc,
+                       kin._C1_SERIES, kin._C2_SERIES, _make_work(), qdd, T)
+        return np.concatenate([xv[6:], qdd])
+
+    def static_configuration(self, command_rad: np.ndarray, q_guess: np.ndarray | None = None) -> np.ndarray:
+        """Static equilibrium q with the servos held at ``command_rad`` (clipped to the limits).
+
+        Minimises V(q; u) by damped Newton from ``q_guess`` (default: the rest state).
+        """
+        u = kin._vector(command_rad, 6, "command_rad")
+        u = np.clip(u, self.servo_lower_rad, self.servo_upper_rad)
+        q0 = self.q_rest if q_guess is None else kin._vector(q_guess, 6, "q_guess")
+        return self._newton_static(q0, u, fixed=False)
+
+    def static_pose(self, command_rad: np.ndarray, q_guess: np.ndarray | None = None) -> np.ndarray:
+        """True tip pose (6,) of the static equilibrium with the servos held at ``command_rad``."""
+        return self.pose_of(self.static_configuration(command_rad, q_guess))
+
+    def pose_of(self, q: np.ndarray) -> np.ndarray:
+        """True world tip pose (6,) of configuration q."""
+        return kin.tip_pose(q, self.params.length0_m, self.params.cable_radius_m, self.params.sensor_offset_m,
+                            self._base_T)
+
+    # -- internals ----------------------------------------------------------------------------
+
+    def _true_pose(self) -> np.ndarray:
+        out = np.empty(6)
+        kin._tip_pose(self._q, self._geo[0], self._geo[1], self._geo[2], self._base_R, self._base_p,
+                      kin._C1_SERIES, kin._C2_SERIES, out)
+        out.flags.writeable = False
+        return out
+
+    def _measured(self, true_pose: np.ndarray, zp: np.ndarray, za: np.ndarray) -> np.ndarray:
+        p = self.params
+        out = np.empty(6)
+        _measure(true_pose, self._drift_m + p.tracker_noise_position_m * zp, p.tracker_noise_angle_rad * za, out)
+        out.flags.writeable = False
+        return out
+
+    def _static(self, q: np.ndarray, wind: np.ndarray, fixed: bool) -> tuple[float, np.ndarray]:
+        grad = np.empty(6)
+        V = _static_terms(q, wind, self._geo, self._masses, self._g_base, self._k_diag, self._A, self._path0,
+                          self._free0, self._rp, self._kc, self._pretension, fixed, kin._C1_SERIES,
+                          kin._C2_SERIES, grad)
+        return V, grad
+
+    def _static_hessian(self, q: np.ndarray, wind: np.ndarray, fixed: bool = False) -> np.ndarray:
+        """Central-difference Hessian of V (symmetrised)."""
+        eps = 1e-7
+        H = np.empty((6, 6))
+        for k in range(6):
+            dq = np.zeros(6)
+            dq[k] = eps
+            H[:, k] = (self._static(q + dq, wind, fixed)[1] - self._static(q - dq, wind, fixed)[1]) / (2 * eps)
+        return 0.5 * (H + H.T)
+
+    def _newton_static(self, q0: np.ndarray, wind: np.ndarray, fixed: bool) -> np.ndarray:
+        """Minimise V(q; wind) by Levenberg-damped Newton steps with a decrease test."""
+        q = np.array(q0, dtype=float)
+        V, g = self._static(q, wind, fixed)
+        lam = 0.0
+        for _ in range(200):
+            if np.max(np.abs(g)) < 1e-9:
+                return q
+            H = self._static_hessian(q, wind, fixed)
+            scale = np.max(np.abs(np.diag(H)))
+            while True:
+                try:
+                    step = -np.linalg.solve(H + lam * scale * np.eye(6), g)
+                except np.linalg.LinAlgError:
+                    lam = max(10 * lam, 1e-6)
+                    continue
+                V_new, g_new = self._static(q + step, wind, fixed)
+                if V_new <= V + 1e-12 * abs(V) or np.max(np.abs(g_new)) < 1e-9:
+                    q, V, g = q + step, V_new, g_new
+                    lam = lam / 10 if lam > 1e-9 else 0.0
+                    break
+                lam = max(10 * lam, 1e-6)
+                if lam > 1e6:
+                    raise NumericalError("static equilibrium search stalled")
+        raise NumericalError(f"static equilibrium not found (|grad| = {np.max(np.abs(g)):.3g} N)")

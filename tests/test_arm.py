@@ -1,0 +1,402 @@
+"""The simulated arm against oracles: closed-form rest state and linearisation, the exact servo lag,
+energy balance, a fitted free response, the exact delay, static equilibria reached by the dynamics,
+the paper's workspace, noise statistics, determinism and input rejection."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import curve_fit, least_squares
+
+from common.config import build
+from common.errors import ConfigError, InputError
+from services.sim.arm import Arm, ArmParams, ArmStep
+
+QUIET = dict(param_jitter=0.0, servo_noise_rad=0.0, tracker_noise_position_m=0.0, tracker_noise_angle_rad=0.0)
+
+
+def _quiet(**kw) -> ArmParams:
+    return ArmParams(**{**QUIET, **kw})
+
+
+# --- parameters -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("field, value", [
+    ("length0_m", float("nan")), ("module1_mass_kg", -0.1), ("cable_stiffness_n_per_m", 0.0),
+    ("delay_ticks", 0), ("substeps", 0), ("param_jitter", 0.5), ("damping_ratio", 1.0),
+    ("servo_upper_rad", -1.0), ("mount_position_m", (0.0, 0.0)), ("tracker_noise_position_m", -1e-3),
+    ("dt_s", float("inf")), ("delay_ticks", 2.0),
+])
+def test_params_validated(field, value):
+    with pytest.raises(ConfigError, match=field):
+        ArmParams(**{field: value})
+
+
+def test_params_build_from_mapping():
+    p = build(ArmParams, {"delay_ticks": 3, "mount_rotvec_rad": [0.0, 0.0, 0.0]})
+    assert p.delay_ticks == 3 and p.mount_rotvec_rad == (0.0, 0.0, 0.0)
+    with pytest.raises(ConfigError, match="delay_tick"):
+        build(ArmParams, {"delay_tick": 3})
+
+
+def test_too_few_substeps_is_a_config_error():
+    with pytest.raises(ConfigError, match="substeps"):
+        Arm(ArmParams(substeps=2))
+
+
+# --- rest state and linearisation ---------------------------------------------------------------
+
+
+def test_rest_state_matches_closed_form():
+    """Straight hanging arm: k_a dL2 = (m2/2 + ms) g - 3 T0, k_a dL1 = (m1/2 + m2 + ms) g - 6 T0."""
+    p = _quiet()
+    arm = Arm(p)
+    g, T0, ka = p.gravity_m_per_s2, p.pretension_n, p.axial_stiffness_n_per_m
+    dl2 = ((p.module2_mass_kg / 2 + p.sensor_mass_kg) * g - 3 * T0) / ka
+    dl1 = ((p.module1_mass_kg / 2 + p.module2_mass_kg + p.sensor_mass_kg) * g - 6 * T0) / ka
+    np.testing.assert_allclose(arm.q_rest, [0, 0, dl1, 0, 0, dl2], atol=1e-12)
+    z_tip = -(2 * p.length0_m + dl1 + dl2 + p.sensor_offset_m)
+    x0 = arm.reset()
+    np.testing.assert_allclose(x0, [0, 0, z_tip, 0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(arm.cable_tensions_n(arm.q, np.zeros(6)), T0, rtol=1e-9)
+    # the rest is an equilibrium of the dynamics: it does not move
+    for _ in range(10):
+        out = arm.step(np.zeros(6))
+    np.testing.assert_allclose(out.true_pose, x0, atol=1e-12)
+    np.testing.assert_allclose(arm.tension_n, T0, rtol=1e-9)
+    np.testing.assert_allclose(arm.dynamics(0.0, np.concatenate([arm.q_rest, np.zeros(6)]), np.zeros(6)), 0.0,
+                               atol=1e-9)
+
+
+@pytest.mark.parametrize("mount", [(0.0, 0.0, 0.0), (math.pi / 2, 0.0, 0.0)])
+def test_other_mounts(mount):
+    """Upright: closed-form compression, tip above the mount; horizontal: sags. Rest is an equilibrium."""
+    p = _quiet(mount_rotvec_rad=mount, mount_position_m=(0.1, -0.2, 1.0))
+    arm = Arm(p)
+    for _ in range(50):
+        out = arm.step(np.zeros(6))
+    np.testing.assert_allclose(out.true_pose, arm.rest_pose, atol=1e-10)
+    np.testing.assert_allclose(arm.backbone_m(3)[0], p.mount_position_m, atol=1e-15)
+    g, T0, ka = p.gravity_m_per_s2, p.pretension_n, p.axial_stiffness_n_per_m
+    if mount == (0.0, 0.0, 0.0):
+        dl2 = (-(p.module2_mass_kg / 2 + p.sensor_mass_kg) * g - 3 * T0) / ka
+        dl1 = (-(p.module1_mass_kg / 2 + p.module2_mass_kg + p.sensor_mass_kg) * g - 6 * T0) / ka
+        z_tip = 1.0 + 2 * p.length0_m + dl1 + dl2 + p.sensor_offset_m
+        np.testing.assert_allclose(arm.rest_pose, [0.1, -0.2, z_tip, 0, 0, 0], atol=1e-12)
+    else:  # the base axis points along -y (R_x(pi/2) e_z); gravity bends the arm down
+        assert arm.rest_pose[1] < -0.2 and arm.rest_pose[2] < 1.0 - 0.05
+
+
+def test_linear_modes_match_hand_linearisation():
+    """Zero gravity: M and K at the straight rest from hand-derived lumped-mass Jacobians."""
+    p = _quiet(gravity_m_per_s2=0.0)
+    arm = Arm(p)
+    T0, ka, d, off = p.pretension_n, p.axial_stiffness_n_per_m, p.cable_radius_m, p.sensor_offset_m
+    L1 = p.length0_m - 6 * T0 / ka
+    L2 = p.length0_m - 3 * T0 / ka
+    np.testing.assert_allclose(arm.q_rest, [0, 0, L1 - p.length0_m, 0, 0, L2 - p.length0_m], atol=1e-12)
+    # x (and y) of each mass point per (dx1, dx2); z per (dL1, dL2)
+    bend = {0: (L1 / 8, 0.0), 1: (L1 / 2 + L2 / 2, L2 / 8), 2: (L1 / 2 + L2 + off, L2 / 2 + off)}
+    axial = {0: (0.5, 0.0), 1: (1.0, 0.5), 2: (1.0, 1.0)}
+    masses = [p.module1_mass_kg, p.module2_mass_kg, p.sensor_mass_kg]
+    M = p.inertia_floor_kg * np.eye(6)
+    for j, m in enumerate(masses):
+        C = np.zeros((3, 6))
+        C[0, 0], C[0, 3] = np.array(bend[j]) / d
+        C[1, 1], C[1, 4] = np.array(bend[j]) / d
+        C[2, 2], C[2, 5] = axial[j]
+        M += m * C.T @ C
+    kb = p.bending_stiffness_nm_per_rad / d**2
+    s = np.array([0, 2 * np.pi / 3, 4 * np.pi / 3])
+    A1 = np.column_stack([-np.cos(s), -np.sin(s), np.ones(3)])
+    A = np.block([[A1, np.zeros((3, 3))], [A1, A1]])
+    K = np.diag([kb, kb, ka, kb, kb, ka]) + p.cable_stiffness_n_per_m * A.T @ A
+    np.testing.assert_allclose(arm.mass_matrix(arm.q_rest), M, rtol=1e-12, atol=1e-12)
+    w2 = np.sort(np.linalg.eigvals(np.linalg.solve(M, K)).real)
+    np.testing.assert_allclose(arm.modal_frequencies_hz, np.sqrt(w2) / (2 * np.pi), rtol=1e-5)
+
+
+def test_default_first_bending_mode_in_band():
+    for seed in range(3):
+        f = Arm(ArmParams(), seed=seed).modal_frequencies_hz
+        assert 1.5 < f[0] <= f[1] < 3.0
+
+
+# --- dynamics ------------------------------------------------------------------------------------
+
+
+def _damped(t, a, zeta, f, phase, c):
+    w = 2 * np.pi * f
+    return a * np.exp(-zeta * w * t) * np.cos(w * np.sqrt(1 - zeta**2) * t + phase) + c
+
+
+def test_free_response_decays_at_the_modal_frequency_and_damping():
+    """Start in the first mode shape: a damped sinusoid with f1 and zeta; energy never increases."""
+    p = _quiet()
+    arm = Arm(p)
+    shape = arm.modal_shapes[:, 0]
+    q0 = arm.q_rest + 1e-4 * shape / np.max(np.abs(shape))  # small: every cable stays taut
+    arm.set_configuration(q0)
+    tip0 = arm.pose_of(q0)[:3] - arm.rest_pose[:3]
+    direction = tip0 / np.linalg.norm(tip0)
+    energy = [arm.energy_j()]
+    x = [tip0 @ direction]
+    for _ in range(150):
+        out = arm.step(np.zeros(6))
+        energy.append(arm.energy_j())
+        x.append((out.true_pose[:3] - arm.rest_pose[:3]) @ direction)
+    assert np.all(np.diff(energy) <= 1e-15)
+    assert energy[-1] < energy[0]
+    t = np.arange(len(x)) * p.dt_s
+    popt, _ = curve_fit(_damped, t, x, p0=[x[0], 0.1, 2.5, 0.0, 0.0])
+    a, zeta, f, _, _ = popt
+    assert f == pytest.approx(arm.modal_frequencies_hz[0], rel=0.01)
+    assert zeta == pytest.approx(p.damping_ratio, rel=0.05)
+    assert 1.5 < f * np.sqrt(1 - zeta**2) < 3.0
+
+
+def test_large_free_response_after_servo_release():
+    """Pull a cable, let go (servo back to 0, then held): energy decays, sway stays in the band."""
+    arm = Arm(_quiet())
+    for _ in range(100):
+        arm.step(np.array([1.5, 0, 0, 1.5, 0, 0]))
+    for _ in range(arm.delay_ticks + 50):  # servo back at 0 (rate limit, then the lag): motion is free
+        arm.step(np.zeros(6))
+    assert np.all(arm.servo_rad < 1e-9)
+    energy = [arm.energy_j()]
+    x = []
+    for _ in range(150):
+        x.append(arm.step(np.zeros(6)).true_pose[0])
+        energy.append(arm.energy_j())
+    assert np.all(np.diff(energy) <= 1e-15)
+    assert energy[-1] - arm.potential_j(arm.q_rest, np.zeros(6)) < 0.1 * (energy[0] - energy[-1])
+    xc = np.array(x) - arm.rest_pose[0]
+    crossings = np.flatnonzero(np.diff(np.sign(xc[:100])) != 0)
+    f = (len(crossings) - 1) / 2 / ((crossings[-1] - crossings[0]) * arm.dt_s)
+    assert 1.5 < f < 3.0
+
+
+def test_energy_conserved_without_damping():
+    """zeta = 0, cables kept taut (30 N pretension, so no slack kinks): the energy error of the
+    integrator shrinks like h. Without the Coriolis term the model is not a Lagrangian and the error
+    levels off at ~1 % instead (checked by mutation: spread 3.3 % -> 1.2 % for 20 -> 320 substeps)."""
+    spread = []
+    for substeps in (20, 320):
+        arm = Arm(_quiet(damping_ratio=0.0, substeps=substeps, pretension_n=30.0))
+        q0 = arm.q_rest + np.array([0.004, 0.002, 0.0, -0.003, 0.001, 0.0])
+        arm.set_configuration(q0, np.array([0.0, 0.05, 0.01, 0.08, 0.0, -0.01]))
+        e_rest = arm.potential_j(arm.q_rest, np.zeros(6))
+        e = [arm.energy_j()]
+        for _ in range(100):
+            arm.step(np.zeros(6))
+            e.append(arm.energy_j())
+            assert np.min(arm.tension_n) > 10.0
+        e = np.array(e)
+        spread.append((e.max() - e.min()) / (e[0] - e_rest))
+    assert spread[0] < 0.08
+    assert spread[1] < 0.005
+    assert spread[0] / spread[1] > 10  # first order in h: 16 expected
+
+
+def test_held_command_settles_at_the_static_equilibrium():
+    arm = Arm(_quiet())
+    u = np.array([1.0, 0.5, 0.2, 0.8, 0.3, 0.6])
+    for _ in range(400):
+        out = arm.step(u)
+    np.testing.assert_allclose(out.true_pose, arm.static_pose(u), atol=1e-6)
+    np.testing.assert_allclose(arm.static_pose(np.zeros(6)), arm.rest_pose, atol=1e-12)
+
+
+# --- timing: servo lag and the delay FIFO -------------------------------------------------------
+
+
+@pytest.mark.parametrize("delay", [1, 3, 7])
+def test_delay_is_exactly_d_ticks(delay):
+    """A command change at tick k leaves x_1..x_{k+D-1} bit-identical and changes x_{k+D}."""
+    k = 4
+    p = ArmParams(delay_ticks=delay)  # with noise and jitter: both arms share the seed
+    ref, arm = Arm(p, seed=5), Arm(p, seed=5)
+    np.testing.assert_array_equal(ref.reset(), arm.reset())
+    u0 = np.full(6, 0.0)
+    u1 = np.full(6, 0.5)
+    for tick in range(k + delay + 5):
+        a = ref.step(u0)
+        b = arm.step(u1 if tick >= k else u0)
+        assert arm.tick == tick + 1
+        np.testing.assert_array_equal(b.applied_rad, u1 if tick >= k else u0)
+        returned = tick + 1  # step at tick `tick` returns x_{tick+1}
+        if returned < k + delay:
+            np.testing.assert_array_equal(a.true_pose, b.true_pose)
+            np.testing.assert_array_equal(a.pose, b.pose)
+            np.testing.assert_array_equal(ref.servo_rad, arm.servo_rad)
+        else:
+            assert np.max(np.abs(a.true_pose - b.true_pose)) > 0.0
+    assert np.max(np.abs(a.true_pose[:3] - b.true_pose[:3])) > 1e-4  # a real response 5 ticks later
+
+
+def test_servo_first_order_lag_is_exact():
+    """Small step (rate limit inactive): after one tick u = du (1 - exp(-dt / tau)), then the lag."""
+    p = _quiet()
+    arm = Arm(p)
+    du = 0.05
+    for _ in range(p.delay_ticks - 1):
+        arm.step(np.full(6, du))
+        np.testing.assert_array_equal(arm.servo_rad, 0.0)
+    for n in range(1, 5):
+        arm.step(np.full(6, du))
+        np.testing.assert_allclose(arm.servo_rad, du * (1 - math.exp(-n * p.dt_s / p.servo_tau_s)), rtol=1e-12)
+
+
+def test_servo_rate_and_position_limits():
+    p = _quiet()
+    arm = Arm(p)
+    big = np.array([100.0, -5.0, 3.0, 1e9, -1e9, 7.0])
+    out = arm.step(big)
+    np.testing.assert_array_equal(out.applied_rad, np.clip(big, p.servo_lower_rad, p.servo_upper_rad))
+    prev = arm.servo_rad
+    max_per_tick = p.servo_rate_rad_per_s * p.dt_s
+    moved_at_rate = 0
+    for _ in range(150):
+        arm.step(big)
+        s = arm.servo_rad
+        assert np.all(s >= p.servo_lower_rad) and np.all(s <= p.servo_upper_rad)
+        assert np.all(np.abs(s - prev) <= max_per_tick * (1 + 1e-12))
+        moved_at_rate += int(np.isclose(abs(s[0] - prev[0]), max_per_tick, rtol=1e-9))
+        prev = s
+    assert moved_at_rate >= 50  # the upper limit (2 pi) is ~65 ticks away at 4.8 rad/s
+    np.testing.assert_allclose(arm.servo_rad, out.applied_rad, atol=1e-9)
+
+
+# --- workspace -------------------------------------------------------------------------------------
+
+
+def _reach(arm: Arm, target: np.ndarray, hold_orientation: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Servo angles inside the limits whose static pose hits the target (least squares)."""
+    guess = [arm.q_rest]
+
+    def residual(u: np.ndarray) -> np.ndarray:
+        q = arm.static_configuration(u, guess[0])
+        guess[0] = q
+        pose = arm.pose_of(q)
+        r = pose[:3] - target[:3]
+        return np.concatenate([r, pose[3:] - target[3:]]) if hold_orientation else r
+
+    mid = 0.5 * (arm.servo_lower_rad + arm.servo_upper_rad)
+    sol = least_squares(residual, mid, bounds=(arm.servo_lower_rad, arm.servo_upper_rad), diff_step=1e-4,
+                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    return sol.x, arm.static_configuration(sol.x)
+
+
+def test_workspace_contains_the_paper_circle_at_mid_height():
+    """5 cm circle around the vertical axis at mid vertical range: reachable with margin (6 cm by
+    position; 5 cm with the rest orientation held and every cable taut)."""
+    arm = Arm(ArmParams(param_jitter=0.0))
+    rest = arm.rest_pose
+    top = arm.static_pose(arm.servo_upper_rad)
+    assert top[2] - rest[2] > 0.04  # the vertical range on the axis
+    z_mid = 0.5 * (rest[2] + top[2])
+    for angle in np.linspace(0, 2 * np.pi, 4, endpoint=False):
+        target = np.array([0.06 * np.cos(angle), 0.06 * np.sin(angle), z_mid, *rest[3:]])
+        u, q = _reach(arm, target, hold_orientation=False)
+        np.testing.assert_allclose(arm.pose_of(q)[:3], target[:3], atol=1e-6)
+        assert np.all(u > arm.servo_lower_rad + 0.5) and np.all(u < arm.servo_upper_rad - 0.5)
+    for angle in np.linspace(0, 2 * np.pi, 3, endpoint=False) + 0.3:
+        target = np.array([0.05 * np.cos(angle), 0.05 * np.sin(angle), z_mid, *rest[3:]])
+        u, q = _reach(arm, target, hold_orientation=True)
+        np.testing.assert_allclose(arm.pose_of(q), target, atol=1e-6)
+        assert np.min(arm.cable_tensions_n(q, u)) > 1.0
+
+
+# --- measurement -----------------------------------------------------------------------------------
+
+
+def test_tracker_noise_statistics():
+    p = ArmParams(param_jitter=0.0)
+    arm = Arm(p, seed=2)
+    dp, da = [], []
+    for _ in range(800):
+        out = arm.step(np.zeros(6))
+        dp.append(out.pose[:3] - out.true_pose[:3])
+        da.append(out.pose[3:] - out.true_pose[3:])  # small rotations near identity compose additively
+    dp, da = np.array(dp), np.array(da)
+    np.testing.assert_allclose(dp.std(axis=0), p.tracker_noise_position_m, rtol=0.08)
+    np.testing.assert_allclose(da.std(axis=0), p.tracker_noise_angle_rad, rtol=0.08)
+    assert np.all(np.abs(dp.mean(axis=0)) < 4 * p.tracker_noise_position_m / np.sqrt(800))
+
+
+def test_tracker_drift_is_a_random_walk():
+    p = _quiet(tracker_drift_m_per_sqrt_s=1e-3)
+    arm = Arm(p)
+    offsets = np.array([(s.pose - s.true_pose)[:3] for s in (arm.step(np.zeros(6)) for _ in range(600))])
+    np.testing.assert_allclose(np.diff(offsets, axis=0).std(), 1e-3 * np.sqrt(p.dt_s), rtol=0.08)
+
+
+def test_backbone_ends_at_the_tip():
+    arm = Arm(ArmParams())
+    for _ in range(30):
+        out = arm.step(np.array([2.0, 0.0, 0.5, 0.0, 1.0, 0.0]))
+    pts = arm.backbone_m(5)
+    assert pts.shape == (11, 3)
+    np.testing.assert_allclose(pts[0], arm.params.mount_position_m, atol=1e-15)
+    assert np.linalg.norm(out.true_pose[:3] - pts[-1]) == pytest.approx(arm.params.sensor_offset_m, rel=1e-12)
+
+
+# --- determinism and input validation --------------------------------------------------------------
+
+
+def _run(arm: Arm, n: int = 40) -> list[ArmStep]:
+    rng = np.random.default_rng(0)
+    return [arm.step(rng.uniform(0, 3, 6)) for _ in range(n)]
+
+
+def test_same_seed_same_run_and_reset_replays():
+    a, b = Arm(ArmParams(), seed=3), Arm(ArmParams(), seed=3)
+    ra, rb = _run(a), _run(b)
+    for x, y in zip(ra, rb, strict=True):
+        np.testing.assert_array_equal(x.pose, y.pose)
+        np.testing.assert_array_equal(x.true_pose, y.true_pose)
+    x0 = a.reset()
+    assert a.tick == 0
+    np.testing.assert_array_equal(x0, b.reset())
+    for x, y in zip(_run(a), ra, strict=True):
+        np.testing.assert_array_equal(x.pose, y.pose)
+
+
+def test_different_seed_different_noise_and_parameters():
+    a, b = Arm(ArmParams(), seed=3), Arm(ArmParams(), seed=4)
+    assert not np.array_equal(a.rest_pose, b.rest_pose)  # per-run parameter jitter
+    assert not np.allclose(a.modal_frequencies_hz, b.modal_frequencies_hz, rtol=1e-6)
+    ra, rb = _run(a), _run(b)
+    noise_a = np.array([s.pose - s.true_pose for s in ra])
+    noise_b = np.array([s.pose - s.true_pose for s in rb])
+    assert np.abs(np.corrcoef(noise_a[:, 0], noise_b[:, 0])[0, 1]) < 0.5
+    # without jitter and noise the seed does not matter
+    np.testing.assert_array_equal(Arm(_quiet(), seed=1).reset(), Arm(_quiet(), seed=2).reset())
+
+
+@pytest.mark.parametrize("bad", [np.zeros(5), np.zeros((6, 1)), np.array([0, 0, np.nan, 0, 0, 0]),
+                                 np.array([np.inf, 0, 0, 0, 0, 0]), "abcdef", None, [1, 2, 3, 4, 5, "x"]])
+def test_bad_command_rejected_and_state_unchanged(bad):
+    clean, arm = Arm(ArmParams(), seed=8), Arm(ArmParams(), seed=8)
+    u = np.full(6, 1.2)
+    for _ in range(3):
+        clean.step(u)
+        arm.step(u)
+    with pytest.raises(InputError):
+        arm.step(bad)
+    assert arm.tick == clean.tick == 3
+    np.testing.assert_array_equal(arm.q, clean.q)
+    for _ in range(10):  # FIFO, servo, rng and arm state all as if the bad call never happened
+        a, b = clean.step(u), arm.step(u)
+        np.testing.assert_array_equal(a.pose, b.pose)
+
+
+def test_step_outputs_are_read_only():
+    out = Arm(ArmParams()).step(np.zeros(6))
+    for arr in (out.pose, out.true_pose, out.applied_rad):
+        assert arr.shape == (6,)
+        with pytest.raises(ValueError):
+            arr[0] = 1.0
