@@ -100,9 +100,9 @@ def run_experiment(
     parts, x = build_parts(config, method=method, gain=gain, seed=seed, model=model)
     arm, observer, controller, predictor = parts.arm, parts.observer, parts.controller, parts.predictor
     dt_s = config.arm.dt_s
-    u_rest = np.zeros(arm.n_servos)
+    u_rest = arm.initial_command_rad
     observer.reset(x)
-    controller.reset(u_rest)
+    controller.reset(u_rest, x)
     if predictor is not None:
         predictor.reset(u_rest)
     meta = {
@@ -116,7 +116,7 @@ def run_experiment(
         "transient_end_s": config.protocol.transient_end_s,
     }
     tr = Trace.allocate(parts.n_ticks, meta)
-    true_x = x.copy()
+    true_x = arm.true_pose.copy()
     u_prev = u_rest
     for k in range(parts.n_ticks):
         xdot = observer.step(x)

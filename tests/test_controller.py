@@ -203,3 +203,23 @@ def test_params_from_config():
         build(ControllerParams, {"stsmc": {"k3": [1.0]}})
     with pytest.raises(ConfigError):
         ControllerParams(gain_factor_k1=float("nan"))
+
+
+def test_rest_rate_bias_is_removed_at_reset():
+    """A model that predicts a drift at the rest pose the run starts from: with the bias removed the
+    controller, holding a reference at that pose, does not move the servos; without, it does."""
+    from dataclasses import replace
+
+    model = state_dependent_plant()
+    x0 = CENTER + np.array([0.004, -0.003, 0.0, 0.0, 0.0, 0.0])  # 'rest' a few mm off the model's equilibrium
+    hold = TrajectoryParams(name="hold")
+    moved = {}
+    for zero in (True, False):
+        p = replace(params(), zero_model_at_start=zero)
+        c = Controller(model, p, make_trajectory(hold, x0), dt_s=DT, lower_rad=LOWER, upper_rad=UPPER)
+        c.reset(np.zeros(6), x0)
+        np.testing.assert_allclose(c.rate_bias, model.xdot(x0, np.zeros(6)) if zero else 0.0)
+        out = c.step(0, x0, None)
+        moved[zero] = np.abs(out.command_rad).max()
+    assert moved[True] < 1e-12
+    assert moved[False] > 1e-4

@@ -155,3 +155,40 @@ def test_params():
         InputEstimator(EstimatorParams(gamma=(1.0, 2.0)), static_model(B1), LOWER, UPPER)
     with pytest.raises(ConfigError):
         InputEstimator(EstimatorParams(), static_model(B1), UPPER, LOWER)
+
+
+def test_zero_residual_weight_leaves_that_component_free():
+    """With W = diag(1,1,1,1,1,0) the estimator solves only the first five rows: the map of a 6x6 W J has
+    a one-dimensional null space and the sixth rate is whatever the solution gives (not chased)."""
+    w = np.eye(6) + np.random.default_rng(2).uniform(-0.1, 0.1, (6, 6))
+    est = InputEstimator(EstimatorParams(gamma=20.0, damping_mu=1e-4, residual_weights=(1, 1, 1, 1, 1, 0)),
+                         TanhMap(w), LOWER, UPPER)
+    v = np.array([0.2, -0.1, 0.15, 0.05, -0.2, 5.0])  # the last target is unreachable: ignored
+    u = iterate(est, v, np.zeros(6), 400)
+    h, _ = TanhMap(w).h_and_jacobian_u(None, u)
+    np.testing.assert_allclose(h[:5], v[:5], atol=1e-4)
+    assert abs(h[5]) < 1.0  # not driven to 5
+
+
+def test_null_space_centring_pulls_back_without_disturbing_the_weighted_rates():
+    w = np.eye(6) + np.random.default_rng(3).uniform(-0.1, 0.1, (6, 6))
+    params = EstimatorParams(gamma=20.0, damping_mu=1e-4, residual_weights=(1, 1, 1, 1, 0, 0), centring_gain_per_s=2.0)
+    est = InputEstimator(params, TanhMap(w), LOWER, UPPER)
+    est.set_centre(np.zeros(6))
+    v = np.array([0.2, -0.1, 0.15, 0.05, 0.0, 0.0])
+    free = InputEstimator(EstimatorParams(gamma=20.0, damping_mu=1e-4, residual_weights=(1, 1, 1, 1, 0, 0)),
+                          TanhMap(w), LOWER, UPPER)
+    u0 = np.array([0.0, 0.0, 0.0, 0.0, 0.6, -0.6])  # start away from the centre in the free directions
+    u_c = iterate(est, v, u0, 800)
+    u_f = iterate(free, v, u0, 800)
+    for u in (u_c, u_f):
+        h, _ = TanhMap(w).h_and_jacobian_u(None, u)
+        np.testing.assert_allclose(h[:4], v[:4], atol=1e-3)
+    assert np.linalg.norm(u_c) < np.linalg.norm(u_f) - 0.1  # centring removed the null-space offset
+
+
+def test_weights_with_zero_need_damping():
+    with pytest.raises(ConfigError, match="damping_mu"):
+        EstimatorParams(damping_mu=0.0, residual_weights=(1, 0))
+    with pytest.raises(ConfigError):
+        EstimatorParams(residual_weights=(-1.0,))

@@ -10,7 +10,10 @@ u_k sent at tick k)::
     v_k    = r_dot_k - f(x_p,k) - v_SMC
     u_k    = InputEstimator.step(x_p,k, u_{k-1}, v_k, dt)      (projected onto the servo limits)
 
-so that an exact model and an exact inversion give e_dot = -v_SMC. f and h are evaluated at the
+so that an exact model and an exact inversion give e_dot = -v_SMC. (f here is the model's f minus the
+rate bias b = f(x0) + h(x0, u0) measured at the rest pose the run starts from, see :meth:`reset`: a
+first-order model identified on one arm predicts a drift of several cm/s at the rest point of another
+arm whose equilibrium sits a few mm away, which the STSMC would otherwise have to integrate away.) f and h are evaluated at the
 *predicted* pose x_p: that is the Smith-predictor idea (the controller acts as if the delay were not
 there, on the pose the arm will have when u_k takes effect); with no correction x_p = x_k.
 
@@ -50,6 +53,7 @@ class ControllerParams:
     stsmc: STSMCParams = field(default_factory=STSMCParams)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     gain_factor_k1: float = 1.0
+    zero_model_at_start: bool = True
 
     def __post_init__(self) -> None:
         if not (self.gain_factor_k1 > 0 and math.isfinite(self.gain_factor_k1)):
@@ -95,11 +99,21 @@ class Controller:
         self.estimator = InputEstimator(params.estimator, model, lower_rad, upper_rad)
         self.reset(0.5 * (self.estimator.lower_rad + self.estimator.upper_rad))
 
-    def reset(self, u0_rad: ArrayLike) -> None:
-        """u_{-1} = u0 (projected onto the limits: it is the command the servos hold), STSMC integral 0."""
+    def reset(self, u0_rad: ArrayLike, x0: ArrayLike | None = None) -> None:
+        """u_{-1} = u0 (projected onto the limits: it is the command the servos hold), STSMC integral 0.
+
+        With ``x0`` (the pose the arm rests at under u0) and ``zero_model_at_start``, the model's rate
+        at that rest point, b = f(x0) + h(x0, u0), is taken as a bias and removed from f from then on
+        (f(x) - b): the arm is known to be still there, so any rate the model predicts is model error.
+        """
         u0 = self._check(u0_rad, self.n_u, "u0_rad")
         self.u_rad = np.clip(u0, self.estimator.lower_rad, self.estimator.upper_rad)
+        self.estimator.set_centre(self.u_rad)
         self.stsmc.reset()
+        self.rate_bias = np.zeros(self.n_x)
+        if x0 is not None and self.params.zero_model_at_start:
+            x0 = self._check(x0, self.n_x, "x0")
+            self.rate_bias = self.model.xdot(x0, self.u_rad)
 
     @staticmethod
     def _check(value: ArrayLike, n: int, name: str) -> np.ndarray:
@@ -125,7 +139,7 @@ class Controller:
             x_p = x_k + self._check(correction_k, self.n_x, "correction_k")
         r, r_dot = self.trajectory.sample(int(k) * self.dt_s)
         e = x_p - r
-        f = self.model.f(x_p)
+        f = self.model.f(x_p) - self.rate_bias
         z_saved = self.stsmc.z.copy()
         try:
             v_smc = self.stsmc.step(e, self.dt_s)

@@ -12,6 +12,18 @@ with ``M`` one of
   v - h decays at rate Gamma in every direction J can reach.
 - ``"transpose"``: gradient flow M = J^T on |v - h|^2 / 2; simplest, slower where J is small.
 
+``residual_weights`` W (one per state component, default all 1) weight the rate error before either
+form: J <- W J, (v - h) <- W (v - h). A zero weight leaves that component to itself - used for the tip
+height and the twist of the simulated PCC arm, which its six cables can barely (z) or not at all (the
+PCC model has no torsion) move: with W = 1 there, a 0.01-sized singular value of J would be inverted
+into large servo motions chasing an error that cannot be removed.
+
+Null-space centring (``centring_gain_per_s`` c > 0): u_dot += -c (I - M J)(u - u_c), which pulls the
+command towards the centre u_c (the start command) only along the directions that change no weighted
+rate. Six servos for the four weighted components of the simulated arm (x, y and the two tilts) leave
+a two-dimensional null space - the common-mode tension of each module - in which the command would
+otherwise drift (slackening a module's cables until it loses authority).
+
 Per step (reads x, u_k and v of this tick, produces u_{k+1}): forward Euler then projection onto the
 servo limits::
 
@@ -57,6 +69,8 @@ class EstimatorParams:
     gamma: tuple[float, ...] = (20.0,)
     method: str = "dls"
     damping_mu: float = 0.01
+    residual_weights: tuple[float, ...] = (1.0,)
+    centring_gain_per_s: float = 0.0
 
     def __post_init__(self) -> None:
         gamma = self.gamma
@@ -72,6 +86,13 @@ class EstimatorParams:
             raise ConfigError(f"estimator.method {self.method!r} unknown; valid: {', '.join(METHODS)}")
         if not (self.damping_mu >= 0 and math.isfinite(self.damping_mu)):
             raise ConfigError(f"estimator.damping_mu must be >= 0 and finite, got {self.damping_mu!r}")
+        if not (self.centring_gain_per_s >= 0 and math.isfinite(self.centring_gain_per_s)):
+            raise ConfigError(f"estimator.centring_gain_per_s must be >= 0, got {self.centring_gain_per_s!r}")
+        w = self.residual_weights
+        if not w or not all(isinstance(v, int | float) and v >= 0 and math.isfinite(v) for v in w):
+            raise ConfigError(f"estimator.residual_weights must be >= 0 and finite, got {w!r}")
+        if self.method == "dls" and self.damping_mu == 0 and min(w) == 0:
+            raise ConfigError("estimator.residual_weights with a zero need damping_mu > 0 (the DLS system is singular)")
 
 
 class InputEstimator:
@@ -97,7 +118,18 @@ class InputEstimator:
         self.upper_rad = upper
         self.gamma = gamma
         self._mu2_eye = params.damping_mu**2 * np.eye(int(model.n_x))
+        n_x = int(model.n_x)
+        if len(params.residual_weights) not in (1, n_x):
+            raise ConfigError(f"estimator.residual_weights has {len(params.residual_weights)} entries, need 1 or {n_x}")
+        self.weights = np.broadcast_to(np.asarray(params.residual_weights, dtype=float), (n_x,)).copy()
+        self.centre_rad = (lower + upper) / 2.0
+        self._eye_u = np.eye(n_u)
+
         self._dls = params.method == "dls"
+
+    def set_centre(self, centre_rad: ArrayLike) -> None:
+        """The command the null-space centring pulls towards (the controller sets the start command)."""
+        self.centre_rad = np.clip(self._check(centre_rad, self.model.n_u, "centre_rad"), self.lower_rad, self.upper_rad)
 
     def _check(self, value: ArrayLike, n: int, name: str) -> np.ndarray:
         arr = np.asarray(value, dtype=float)
@@ -108,13 +140,22 @@ class InputEstimator:
         return arr
 
     def _direction(self, jac: np.ndarray, residual: np.ndarray) -> np.ndarray:
-        """M (v - h): J^T (J J^T + mu^2 I)^-1 r via one solve, or J^T r."""
+        """M (v - h): J^T (J J^T + mu^2 I)^-1 r via one solve, or J^T r (J, r row-weighted by W)."""
+        jac = self.weights[:, None] * jac
+        residual = self.weights * residual
         if not self._dls:
             return jac.T @ residual
         try:
             return jac.T @ np.linalg.solve(jac @ jac.T + self._mu2_eye, residual)
         except np.linalg.LinAlgError as exc:
             raise NumericalError(f"J J^T + mu^2 I is singular (damping_mu={self.params.damping_mu}): {exc}") from exc
+
+    def _null_projector(self, jac: np.ndarray) -> np.ndarray:
+        """I - M J with the weighted J: the servo directions that change no weighted rate (to first order)."""
+        wj = self.weights[:, None] * jac
+        m = wj.T @ np.linalg.solve(wj @ wj.T + max(self.params.damping_mu, 1e-6) ** 2 * np.eye(wj.shape[0]),
+                                   np.eye(wj.shape[0]))
+        return self._eye_u - m @ wj
 
     def step(self, x: ArrayLike, u: ArrayLike, v: ArrayLike, dt_s: float) -> np.ndarray:
         """Read (x, u_k, v), return u_{k+1} = clip(u_k + dt Gamma M (v - h(x, u_k)), lower, upper).
@@ -128,7 +169,10 @@ class InputEstimator:
         if not (isinstance(dt_s, int | float) and dt_s > 0 and math.isfinite(dt_s)):
             raise InputError(f"dt_s must be positive and finite, got {dt_s!r}")
         h, jac = self.model.h_and_jacobian_u(x, u)
-        u_next = u + dt_s * self.gamma * self._direction(jac, v - h)
+        u_dot = self.gamma * self._direction(jac, v - h)
+        if self.params.centring_gain_per_s > 0:
+            u_dot = u_dot - self.params.centring_gain_per_s * self._null_projector(jac) @ (u - self.centre_rad)
+        u_next = u + dt_s * u_dot
         if not np.isfinite(u_next).all():
             raise NumericalError(f"input estimator produced a non-finite command from x={x}, u={u}, v={v}")
         return np.clip(u_next, self.lower_rad, self.upper_rad)
@@ -138,6 +182,7 @@ class InputEstimator:
         x = self._check(x, self.model.n_x, "x")
         u = self._check(u, self.model.n_u, "u")
         _, jac = self.model.h_and_jacobian_u(x, u)
+        jac = self.weights[:, None] * jac
         if self._dls:
             m = jac.T @ np.linalg.inv(jac @ jac.T + self._mu2_eye)
         else:

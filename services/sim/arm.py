@@ -88,6 +88,9 @@ class ArmParams:
     servo_lower_rad: float = 0.0
     servo_upper_rad: float = 2.0 * math.pi  # one turn of the horn
     servo_noise_rad: float = 0.001  # Gaussian, redrawn each tick, on the winding angle (encoder/deadband)
+    # where a run starts: every servo at this angle, the arm at the static equilibrium it gives. The
+    # experiment protocol starts at mid range (pi), the centre of the workspace (mid height on the axis).
+    initial_command_rad: float = 0.0
     # timing
     delay_ticks: int = 7
     dt_s: float = 0.02
@@ -127,6 +130,9 @@ class ArmParams:
             raise ConfigError(
                 f"ArmParams.servo_upper_rad ({self.servo_upper_rad!r}) must be finite and above "
                 f"servo_lower_rad ({self.servo_lower_rad!r})")
+        if not self.servo_lower_rad <= self.initial_command_rad <= self.servo_upper_rad:
+            raise ConfigError(
+                f"ArmParams.initial_command_rad ({self.initial_command_rad!r}) must lie within the servo limits")
         for name in ("delay_ticks", "substeps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not value >= 1:
@@ -458,8 +464,9 @@ class Arm:
     # -- state ---------------------------------------------------------------------------------
 
     def reset(self) -> np.ndarray:
-        """Start a run: re-seed, draw the per-run parameters, place the arm at its static rest with
-        u = 0 (cables at their pretension), empty the delay FIFO (zeros) and return x_0 (measured)."""
+        """Start a run: re-seed, draw the per-run parameters, place the arm at its static equilibrium with
+        every servo at ``initial_command_rad`` (0: the rest, cables at their pretension), fill the delay
+        FIFO with that command and return x_0 (measured)."""
         p = self.params
         self._rng = np.random.default_rng(self.seed)
         z = np.clip(self._rng.standard_normal(_N_JITTER), -3.0, 3.0)
@@ -503,18 +510,30 @@ class Arm:
                                 self.servo_lower_rad, self.servo_upper_rad])
         self._mats = np.stack([self._D, self._A])
 
-        self._q = q_rest.copy()
+        u_init = np.full(6, p.initial_command_rad)
+        q_init = q_rest if p.initial_command_rad == 0.0 else self._newton_static(q_rest, u_init, fixed=False)
+        self._q = q_init.copy()
         self._qd = np.zeros(6)
-        self._servo = np.zeros(6)
+        self._servo = u_init.copy()
         self._tension = np.zeros(6)
-        self._fifo = np.zeros((p.delay_ticks, 6))
+        self._fifo = np.tile(u_init, (p.delay_ticks, 1))
         self._fifo_index = 0
         self._drift_m = np.zeros(3)
         self.tick = 0
         self.q_rest = q_rest.copy()
-        self.rest_pose = self._true_pose()
+        self.rest_pose = self.pose_of(q_rest)
         z = self._rng.standard_normal(6)
-        return self._measured(self.rest_pose, z[0:3], z[3:6])
+        return self._measured(self._true_pose(), z[0:3], z[3:6])
+
+    @property
+    def true_pose(self) -> np.ndarray:
+        """The noise-free tip pose of the current state (that of the last returned measurement)."""
+        return self._true_pose()
+
+    @property
+    def initial_command_rad(self) -> np.ndarray:
+        """The servo command the run started from (what the arm settled under at reset)."""
+        return np.full(6, self.params.initial_command_rad)
 
     def step(self, command_rad: np.ndarray) -> ArmStep:
         """One 20 ms tick: accept u_k (clipped to the servo limits), integrate [t_k, t_{k+1}) with the
