@@ -22,6 +22,9 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "experiment": ("experiments.commands", "experiment", "run one in-process closed-loop experiment"),
     "demo": ("experiments.commands", "demo", "the `make run` job: each method at one gain, compared"),
     "identify": ("experiments.commands", "identify", "identify the SINDYc model of the arm (pysindy)"),
+    "viz": ("services.viz.service", "viz", "Rerun viewer: the bus to an .rrd file and/or a web viewer on 127.0.0.1"),
+    "sim": ("services.sim.service", "sim", "the simulated arm on the bus (lockstep or real time)"),
+    "predictor": ("services.predictor.service", "predictor", "the learned Smith predictor on the bus"),
     "study": ("experiments.study", "study", "run or resume the study grid: statistics, REPORT.md, figures, results.csv"),
 }
 

@@ -1,0 +1,432 @@
+"""The viewer service: everything under ``softsmith/<robot>/`` -> a Rerun recording.
+
+    softsmith viz --rrd runs/live.rrd                 (a file to open later: ``rerun runs/live.rrd``)
+    softsmith viz --serve --web-port 9090             (a live web viewer on http://127.0.0.1:9090)
+
+The loop drains one queue on ``Topics.all()``, decodes each payload with ``decode_any`` and hands it to
+:class:`~services.viz.logging.RunLogger`, which logs it at its source tick. A bad payload (not a
+message, a message on a key that carries another type, a key that is not a stream) is counted by
+reason and logged once per reason; it never stops the service. The service declares the liveliness
+token ``viz/alive`` (last, so "alive" means "ready") and answers ``viz/config`` queries with its
+parameters, counters and viewer URLs as JSON (read-only: a query with a payload gets an error reply).
+
+Sinks: a ``FileSink`` when ``rrd_path`` is set; with ``serve_grpc`` a ``GrpcServerSink`` bound to
+127.0.0.1 and a web viewer on 127.0.0.1. The web viewer is the ``rerun`` binary of the rerun-sdk wheel
+run as ``rerun --serve-web --bind 127.0.0.1 <grpc url>`` (it only serves the viewer's HTML/Wasm and
+opens no window), because ``rr.serve_web_viewer`` in 0.41 binds every interface and has no bind
+parameter (rerun issue #5882). It is started with ``subprocess`` (fork+exec without running Python
+in the child, which does not disturb an open Zenoh session). On stop the recording is flushed and
+disconnected (the .rrd footer is written) and the web viewer is terminated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import logging
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.parse
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import rerun as rr
+
+from common.bus import Bus, BusConfig, ZenohBus
+from common.errors import BusError, ConfigError, InputError, SoftsmithError
+from common.messages import MessageRejected, decode_any
+from common.topics import Topics, check_name
+from services.viz.blueprint import make_blueprint
+from services.viz.logging import RunLogger
+
+log = logging.getLogger("softsmith.viz")
+
+SERVICE = "viz"
+LOOPBACK = "127.0.0.1"
+#: longest wait for a message before the loop answers queries and checks the stop flag (s)
+POLL_S = 0.05
+#: how long the web viewer / gRPC server may take to start listening (s)
+SERVE_TIMEOUT_S = 15.0
+#: rejection reasons of the service itself (the decoder's are common.messages.REASONS)
+UNKNOWN_KEY = "unknown_key"  # a key under the robot's namespace that is not a data stream
+WRONG_TOPIC = "wrong_topic"  # a valid message on a key that carries another type
+UNLOGGABLE = "unloggable"  # RunLogger refused it (no entity for the type)
+
+
+@dataclass(frozen=True)
+class VizParams:
+    """Viewer service parameters.
+
+    ``rrd_path``: write the recording there ("" = no file). ``serve_grpc``: also serve it live on
+    127.0.0.1 (gRPC on ``grpc_port``, web viewer on ``web_port``; 0 = a free port, reported in the log
+    and the config query). ``dt_s`` maps ticks to the time timeline, ``delay_ticks`` is D (modelling
+    error), ``queue_capacity`` bounds the receive queue, ``history_ticks`` the pairing buffers.
+    """
+
+    rrd_path: str = ""
+    serve_grpc: bool = False
+    grpc_port: int = 0
+    web_port: int = 0
+    robot: str = "sim0"
+    dt_s: float = 0.02
+    delay_ticks: int = 7
+    queue_capacity: int = 4096
+    history_ticks: int = 256
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.rrd_path, str):
+            raise ConfigError(f"viz.rrd_path must be a string, got {self.rrd_path!r}")
+        if not isinstance(self.serve_grpc, bool):
+            raise ConfigError(f"viz.serve_grpc must be true/false, got {self.serve_grpc!r}")
+        for name in ("grpc_port", "web_port"):
+            port = getattr(self, name)
+            if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+                raise ConfigError(f"viz.{name} must be an integer 0-65535 (0 = a free port), got {port!r}")
+        check_name(self.robot, "viz.robot")
+        if not self.dt_s > 0:
+            raise ConfigError(f"viz.dt_s must be > 0, got {self.dt_s}")
+        for name in ("delay_ticks", "queue_capacity", "history_ticks"):
+            value = getattr(self, name)
+            low = self.delay_ticks + 1 if name == "history_ticks" else 1  # delay_ticks is checked first
+            if isinstance(value, bool) or not isinstance(value, int) or not value >= low:
+                raise ConfigError(f"viz.{name} must be an integer >= {low}, got {value!r}")
+
+
+@dataclass
+class VizCounters:
+    """What the loop saw: payloads received, messages logged, rejections by reason, queue drops."""
+
+    received: int = 0
+    logged: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    dropped: int = 0
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "received": self.received,
+            "logged": self.logged,
+            "rejected": dict(self.rejected),
+            "rejected_total": self.rejected_total,
+            "dropped": self.dropped,
+        }
+
+
+# ---------------------------------------------------------------------------------------------------
+# serving on loopback
+
+
+def loopback_port(port: int = 0) -> int:
+    """``port`` if it is free on 127.0.0.1 (BusError otherwise), or a free one for 0.
+
+    The port is released before the server binds it; another process could take it in between.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((LOOPBACK, port))
+        except OSError as exc:
+            raise BusError(f"port {port} on {LOOPBACK} is not free: {exc}") from exc
+        return int(s.getsockname()[1])
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection((LOOPBACK, port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def _wait_listening(port: int, what: str, alive: Any = None) -> None:
+    deadline = time.monotonic() + SERVE_TIMEOUT_S
+    while not _listening(port):
+        if alive is not None and not alive():
+            raise BusError(f"{what} exited before listening on {LOOPBACK}:{port}")
+        if time.monotonic() > deadline:
+            raise BusError(f"{what} is not listening on {LOOPBACK}:{port} after {SERVE_TIMEOUT_S:g} s")
+        time.sleep(0.05)
+
+
+def rerun_binary() -> Path:
+    """The ``rerun`` executable shipped in the rerun-sdk wheel (package ``rerun_cli``)."""
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is None or spec.origin is None:
+        raise BusError("the rerun-sdk wheel's rerun_cli package is missing: cannot serve the web viewer")
+    path = Path(spec.origin).parent / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
+    if not path.is_file():
+        raise BusError(f"rerun binary not found at {path}: cannot serve the web viewer")
+    return path
+
+
+class WebViewer:
+    """The Rerun web viewer served on 127.0.0.1:``port``, showing the gRPC server at ``grpc_url``."""
+
+    def __init__(self, grpc_url: str, port: int):
+        self.grpc_url = grpc_url
+        self.port = port
+        cmd = [
+            str(rerun_binary()),
+            "--serve-web",
+            "--bind",
+            LOOPBACK,
+            "--web-viewer-port",
+            str(port),
+            grpc_url,
+        ]
+        self._proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        try:
+            _wait_listening(port, "the rerun web viewer", alive=lambda: self._proc.poll() is None)
+        except BusError:
+            self.stop()
+            raise
+
+    @property
+    def url(self) -> str:
+        """The address to open in a browser (it connects the viewer to the gRPC server)."""
+        return f"http://{LOOPBACK}:{self.port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    def stop(self) -> None:
+        """Terminate the viewer process (kill it if it does not exit within 5 s)."""
+        if self._proc.poll() is not None:
+            return
+        self._proc.terminate()
+        try:
+            self._proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(timeout=5.0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the service loop
+
+
+class _Viz:
+    """State of one run of the loop (kept in one place so the query handler can report it)."""
+
+    def __init__(self, bus: Bus, params: VizParams):
+        self.bus = bus
+        self.params = params
+        self.topics = Topics(params.robot)
+        self.types = self.topics.message_types()
+        self.kinds = {key: name for name, key in self.topics.streams().items()}
+        self.counters = VizCounters()
+        self.urls: dict[str, str] = {}
+        self._warned: set[str] = set()
+        self.logger: RunLogger | None = None
+
+    def reject(self, reason: str, key: str, text: str) -> None:
+        self.counters.rejected[reason] = self.counters.rejected.get(reason, 0) + 1
+        if reason not in self._warned:
+            self._warned.add(reason)
+            log.warning(
+                "viz: dropped a payload on %s (%s): %s; further %s rejections are only counted",
+                key,
+                reason,
+                text,
+                reason,
+            )
+
+    def handle(self, items: list[tuple[str, bytes]]) -> None:
+        assert self.logger is not None
+        for key, payload in items:
+            self.counters.received += 1
+            expected = self.types.get(key)
+            if expected is None:
+                self.reject(UNKNOWN_KEY, key, "not a softsmith data stream")
+                continue
+            try:
+                msg = decode_any(payload)
+            except MessageRejected as exc:
+                self.reject(exc.reason, key, str(exc))
+                continue
+            if type(msg) is not expected:
+                self.reject(WRONG_TOPIC, key, f"a {msg.TYPE} message where {expected.__name__} is carried")
+                continue
+            try:
+                self.logger.log(self.kinds[key], msg)
+            except InputError as exc:
+                self.reject(UNLOGGABLE, key, str(exc))
+                continue
+            self.counters.logged += 1
+
+    def answer_config(self, payload: bytes | None) -> bytes:
+        if payload:
+            raise ConfigError("viz: the configuration is read-only here; restart the service to change it")
+        return json.dumps(
+            {
+                "service": SERVICE,
+                "params": dataclasses.asdict(self.params),
+                "counters": self.counters.as_dict(),
+                "urls": self.urls,
+            }
+        ).encode()
+
+
+def run_viz(bus: Bus, params: VizParams, stop: threading.Event) -> VizCounters:
+    """Log everything under ``softsmith/<robot>/`` to the sinks of ``params`` until ``stop`` is set.
+
+    Set-up order: sinks and blueprint, web viewer, receive queue, config queryable, then the
+    ``viz/alive`` token (so a live token means ready). After ``stop`` the queue is drained once more,
+    the recording flushed and disconnected, the web viewer stopped. Returns the counters.
+    ConfigError when there is nothing to write to (no ``rrd_path`` and no ``serve_grpc``); BusError
+    when a port is taken or the viewer does not start.
+    """
+    if not params.rrd_path and not params.serve_grpc:
+        raise ConfigError("viz: nothing to show to: give an .rrd path (--rrd FILE) and/or --serve")
+    state = _Viz(bus, params)
+    recording = rr.RecordingStream(f"softsmith-{params.robot}")
+    web: WebViewer | None = None
+    entities: list[Any] = []
+    try:
+        sinks: list[Any] = []
+        if params.rrd_path:
+            path = Path(params.rrd_path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(path))
+            state.urls["rrd"] = str(path)
+        grpc_port = 0
+        if params.serve_grpc:
+            grpc_port = loopback_port(params.grpc_port)
+            server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=grpc_port)
+            sinks.append(server)
+            state.urls["grpc"] = server.uri
+        recording.set_sinks(*sinks, default_blueprint=make_blueprint())
+        if params.serve_grpc:
+            _wait_listening(grpc_port, "the rerun gRPC server")
+            web = WebViewer(state.urls["grpc"], loopback_port(params.web_port))
+            state.urls["web"] = web.url
+            log.info("viz: web viewer at %s", web.url)
+        state.logger = RunLogger(
+            recording, dt_s=params.dt_s, delay_ticks=params.delay_ticks, history_ticks=params.history_ticks
+        )
+        queue = bus.queue(state.topics.all(), params.queue_capacity)
+        entities.append(queue)
+        entities.append(bus.queryable(state.topics.config(SERVICE), state.answer_config))
+        entities.append(bus.liveliness_token(state.topics.alive(SERVICE)))
+        log.info(
+            "viz: logging %s to %s", state.topics.all(), ", ".join(f"{k} {v}" for k, v in state.urls.items())
+        )
+        while not stop.is_set():
+            state.handle(queue.wait(POLL_S))
+            state.counters.dropped = queue.dropped
+            bus.poll_queries()
+        # what had arrived before the stop (bounded: at most a few queue-fulls)
+        for _ in range(8):
+            items = queue.drain()
+            if not items:
+                break
+            state.handle(items)
+        state.counters.dropped = queue.dropped
+    finally:
+        for entity in reversed(entities):
+            try:
+                entity.close()
+            except SoftsmithError as exc:  # e.g. the bus was closed under us; nothing left to undeclare
+                log.debug("viz: closing %s: %s", type(entity).__name__, exc)
+        try:
+            recording.flush(timeout_sec=5.0)
+        except (
+            RuntimeError
+        ) as exc:  # a sink died (e.g. the gRPC server thread); the file sink is still closed
+            log.warning("viz: flushing the recording: %s", exc)
+        recording.disconnect()
+        if web is not None:
+            web.stop()
+    log.info("viz: stopped; %s", json.dumps(state.counters.as_dict()))
+    return state.counters
+
+
+# ---------------------------------------------------------------------------------------------------
+# CLI
+
+
+def add_viz_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``softsmith viz``."""
+    parser.add_argument("--rrd", default="", metavar="FILE", help="write the recording to this .rrd file")
+    parser.add_argument(
+        "--serve", action="store_true", help=f"serve a live web viewer (and its gRPC server) on {LOOPBACK}"
+    )
+    parser.add_argument(
+        "--grpc-port", type=int, default=0, metavar="N", help="gRPC port (default: a free one)"
+    )
+    parser.add_argument(
+        "--web-port", type=int, default=0, metavar="N", help="web viewer port (default: a free one)"
+    )
+    parser.add_argument("--robot", default="sim0", metavar="NAME", help="robot namespace (default sim0)")
+    parser.add_argument("--dt", type=float, default=0.02, metavar="S", help="tick period in s (default 0.02)")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint tcp/HOST:PORT to connect to (repeatable; default from "
+        "SOFTSMITH_ZENOH_CONNECT or tcp/127.0.0.1:7447)",
+    )
+
+
+def viz(args: argparse.Namespace) -> int:
+    """``softsmith viz``: run the viewer service until SIGINT/SIGTERM."""
+    params = VizParams(
+        rrd_path=args.rrd,
+        serve_grpc=args.serve,
+        grpc_port=args.grpc_port,
+        web_port=args.web_port,
+        robot=args.robot,
+        dt_s=args.dt,
+    )
+    config = BusConfig.from_env()
+    if args.connect:  # the command line wins over the environment
+        config = dataclasses.replace(config, connect=tuple(args.connect))
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("viz: signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with ZenohBus(config) as bus:
+            counters = run_viz(bus, params, stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(json.dumps({"viz": counters.as_dict(), "rrd": params.rrd_path or None}))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m services.viz.service ...`` (same as ``softsmith viz ...``)."""
+    parser = argparse.ArgumentParser(prog="softsmith viz", description=__doc__.splitlines()[0])
+    add_viz_arguments(parser)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return viz(args)
+    except SoftsmithError as exc:
+        print(f"softsmith viz: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

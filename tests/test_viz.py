@@ -1,0 +1,736 @@
+"""The viewer service: bus messages -> Rerun entities, read back from the .rrd and compared with the
+values computed here from what was published (the oracle is the published data itself)."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from common.bus import BusConfig, MemoryBus, QueryError, ZenohBus
+from common.errors import BusError, ConfigError, InputError
+from common.messages import (
+    ArmShape,
+    ControllerState,
+    Correction,
+    Pose,
+    PredictorStats,
+    RunControl,
+    ServoApplied,
+    ServoCommand,
+    decode_any,
+    encode,
+)
+from common.topics import Topics
+from experiments.trace import Trace
+from services.viz.blueprint import make_blueprint
+from services.viz.logging import RunLogger
+from services.viz.service import VizParams, WebViewer, loopback_port, run_viz
+
+ROOT = Path(__file__).resolve().parents[1]
+D = 7
+DT = 0.02
+N = 40
+TOPICS = Topics("sim0")
+
+
+# ---------------------------------------------------------------------------------------------------
+# reading a recording back
+
+
+def read_rrd(path: Path) -> dict[str, dict[str, dict[int, list]]]:
+    """entity -> component column -> tick -> list of values logged at that tick (temporal data only)."""
+    out: dict[str, dict[str, dict[int, list]]] = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static or "tick" not in chunk.timeline_names:
+            continue
+        data = chunk.to_record_batch().to_pydict()
+        ticks = data.pop("tick")
+        comps = {k: v for k, v in data.items() if ":" in k}
+        entity = out.setdefault(chunk.entity_path.lstrip("/"), {})
+        for comp, values in comps.items():
+            col = entity.setdefault(comp.split(":", 1)[1], {})
+            for t, v in zip(ticks, values, strict=True):
+                col.setdefault(int(t), []).append(v)
+    return out
+
+
+def read_times(path: Path, entity: str) -> dict[int, float]:
+    """tick -> time (s) of the rows of ``entity``."""
+    out: dict[int, float] = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path.lstrip("/") == entity and "time" in chunk.timeline_names:
+            data = chunk.to_record_batch().to_pydict()
+            for k, t in zip(data["tick"], data["time"], strict=True):
+                out[int(k)] = t.total_seconds()
+    return out
+
+
+def static_text(path: Path, entity: str) -> str:
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static and chunk.entity_path.lstrip("/") == entity:
+            data = chunk.to_record_batch().to_pydict()
+            for k, v in data.items():
+                if k.endswith(":text"):
+                    return v[-1][0]
+    raise AssertionError(f"no static text on {entity}")
+
+
+def scalar_series(rec: dict, entity: str) -> dict[int, float]:
+    col = rec[entity]["scalars"]
+    assert all(len(v) == 1 for v in col.values()), f"{entity}: several rows at one tick"
+    return {k: v[0][0] for k, v in col.items()}
+
+
+def strips(rec: dict, entity: str) -> dict[int, np.ndarray]:
+    col = rec[entity]["strips"]
+    return {k: np.array(v[0], float) for k, v in col.items()}
+
+
+# ---------------------------------------------------------------------------------------------------
+# a synthetic run
+
+
+def synthetic_run(n: int = N, seed: int = 3) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    k = np.arange(n)
+    pose = np.zeros((n, 6))
+    pose[:, 0] = 0.05 * np.cos(0.15 * k) + 1e-4 * rng.standard_normal(n)
+    pose[:, 1] = 0.05 * np.sin(0.15 * k) + 1e-4 * rng.standard_normal(n)
+    pose[:, 2] = -0.4 + 1e-3 * np.sin(0.05 * k)
+    pose[:, 3:] = 0.1 * rng.standard_normal((n, 3))
+    reference = pose + np.concatenate([5e-3 * rng.standard_normal((n, 3)), np.zeros((n, 3))], axis=1)
+    correction = 2e-3 * rng.standard_normal((n, 6))
+    shapes = np.stack([np.linspace([0, 0, 0], pose[i, :3], 5) for i in range(n)])
+    command = 0.5 * rng.standard_normal((n, 6))
+    applied = np.clip(command, -0.6, 0.6)
+    return {
+        "pose": pose,
+        "reference": reference,
+        "correction": correction,
+        "shapes": shapes,
+        "command": command,
+        "applied": applied,
+    }
+
+
+def mode_at(k: int) -> str:
+    return "stale" if 10 <= k < 15 else "fresh"
+
+
+LATE_CORRECTION_TICK = 3  # its correction is published after pose 3 + D, the other pairing path
+
+
+def messages(run: dict[str, np.ndarray]) -> list[tuple[str, bytes]]:
+    """(key, payload) in the order a live run would publish them, one tick late correction."""
+    out: list[tuple[str, bytes]] = []
+    late: list[tuple[str, bytes]] = []
+    out.append((TOPICS.run_control, encode(RunControl(0, 0, "start", "run-1"))))
+    for k in range(len(run["pose"])):
+        stamp = k * 20_000_000
+        x, r = run["pose"][k], run["reference"][k]
+        out.append((TOPICS.pose, encode(Pose.from_vector(k, stamp, x))))
+        corr = (TOPICS.correction, encode(Correction(k, stamp, run["correction"][k], np.full(6, 1e-6), True)))
+        (late if k == LATE_CORRECTION_TICK else out).append(corr)
+        if k == LATE_CORRECTION_TICK + D + 2:
+            out.extend(late)
+        out.append((TOPICS.controller_state, encode(ControllerState(k, stamp, r, x - r, x, mode_at(k)))))
+        out.append((TOPICS.servo_command, encode(ServoCommand(k, stamp, run["command"][k]))))
+        out.append((TOPICS.servo_applied, encode(ServoApplied(k, stamp, run["applied"][k]))))
+        out.append((TOPICS.arm_shape, encode(ArmShape(k, stamp, run["shapes"][k]))))
+        out.append((TOPICS.predictor_stats, encode(PredictorStats(k, stamp, k, D, 1e-4 * k, k, 0))))
+    return out
+
+
+def garbage() -> tuple[list[tuple[str, bytes]], dict[str, int]]:
+    """Bad payloads and the rejection reason each must be counted under."""
+    obj = msgpack.unpackb(encode(Pose.from_vector(5, 0, np.zeros(6))))
+    obj["position_m"] = [float("nan"), 0.0, 0.0]
+    old = msgpack.unpackb(encode(Pose.from_vector(5, 0, np.zeros(6))))
+    old["schema_version"] = 99
+    items = [
+        (TOPICS.pose, b"\x00\xff\xfe not msgpack"),  # garbage
+        (TOPICS.pose, msgpack.packb([1, 2, 3])),  # not_a_map
+        (TOPICS.pose, msgpack.packb(obj)),  # non_finite
+        (TOPICS.pose, msgpack.packb(old)),  # version
+        (TOPICS.correction, encode(Pose.from_vector(5, 0, np.ones(6)))),  # wrong_topic
+        (f"{TOPICS.prefix}/somebody/else", encode(Pose.from_vector(5, 0, np.ones(6)))),  # unknown_key
+        (TOPICS.pose, b""),  # garbage
+    ]
+    expected = {
+        "garbage": 2,
+        "not_a_map": 1,
+        "non_finite": 1,
+        "version": 1,
+        "wrong_topic": 1,
+        "unknown_key": 1,
+    }
+    return items, expected
+
+
+# ---------------------------------------------------------------------------------------------------
+# the service loop on a MemoryBus
+
+
+def start_viz(bus: MemoryBus, params: VizParams) -> tuple[threading.Thread, threading.Event, list]:
+    stop = threading.Event()
+    result: list = []
+
+    def target() -> None:
+        try:
+            result.append(run_viz(bus, params, stop))
+        except BaseException as exc:  # surfaced by the test, not lost in the thread
+            result.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    return thread, stop, result
+
+
+def query_config(bus, timeout_s: float = 2.0) -> dict:
+    reply = bus.get(TOPICS.config("viz"), timeout_s=timeout_s)
+    assert reply is not None, "viz/config did not answer"
+    return json.loads(reply)
+
+
+def wait_received(bus, n: int, timeout_s: float = 10.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        cfg = query_config(bus)
+        if cfg["counters"]["received"] >= n or time.monotonic() > deadline:
+            return cfg
+        time.sleep(0.01)
+
+
+def stop_viz(thread: threading.Thread, stop: threading.Event, result: list):
+    stop.set()
+    thread.join(timeout=20)
+    assert not thread.is_alive(), "run_viz did not stop"
+    assert len(result) == 1
+    if isinstance(result[0], BaseException):
+        raise result[0]
+    return result[0]
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory):
+    """One synthetic run through run_viz on a MemoryBus: (run data, counters, config reply, records)."""
+    rrd = tmp_path_factory.mktemp("viz") / "live.rrd"
+    viz_bus = MemoryBus()
+    pub = viz_bus.session()
+    thread, stop, result = start_viz(viz_bus, VizParams(rrd_path=str(rrd), dt_s=DT, delay_ticks=D))
+    assert pub.wait_alive([TOPICS.alive("viz")], 10.0), "viz never became alive"
+    run = synthetic_run()
+    good = messages(run)
+    bad, expected_rejections = garbage()
+    publishers: dict = {}
+    items = good[:50] + bad + good[50:]
+    for key, payload in items:
+        if key not in publishers:
+            publishers[key] = pub.publisher(key)
+        publishers[key].put(payload)
+    cfg = wait_received(pub, len(items))
+    with pytest.raises(QueryError, match="read-only"):
+        pub.get(TOPICS.config("viz"), b'{"dt_s": 1}', timeout_s=2.0)
+    counters = stop_viz(thread, stop, result)
+    assert not pub.alive(TOPICS.alive("viz")), "the token outlived the service"
+    pub.close()
+    viz_bus.close()
+    return {
+        "run": run,
+        "counters": counters,
+        "config": cfg,
+        "rec": read_rrd(rrd),
+        "rrd": rrd,
+        "n_good": len(good),
+        "n_bad": len(bad),
+        "rejections": expected_rejections,
+    }
+
+
+def test_counters_and_config_reply(live_run):
+    counters, cfg = live_run["counters"], live_run["config"]
+    assert counters.received == live_run["n_good"] + live_run["n_bad"]
+    assert counters.logged == live_run["n_good"]
+    assert {k: v for k, v in counters.rejected.items() if v} == live_run["rejections"]
+    assert counters.dropped == 0
+    assert cfg["service"] == "viz"
+    assert cfg["params"]["delay_ticks"] == D and cfg["params"]["dt_s"] == DT
+    assert cfg["counters"]["received"] == counters.received
+    assert cfg["urls"]["rrd"] == str(live_run["rrd"])
+
+
+def test_tracking_error_equals_pose_minus_reference(live_run):
+    run, rec = live_run["run"], live_run["rec"]
+    e_mm = (run["pose"][:, :2] - run["reference"][:, :2]) * 1000.0
+    ex, ey, exy = (scalar_series(rec, f"errors/tracking/{a}_mm") for a in ("x", "y", "xy"))
+    assert sorted(exy) == list(range(N))
+    for k in range(N):
+        assert ex[k] == pytest.approx(e_mm[k, 0], rel=1e-12, abs=1e-12)
+        assert ey[k] == pytest.approx(e_mm[k, 1], rel=1e-12, abs=1e-12)
+        assert exy[k] == pytest.approx(np.linalg.norm(e_mm[k]), rel=1e-12)
+    # spot check written out: tick 10
+    assert exy[10] == pytest.approx(1000.0 * np.linalg.norm(run["pose"][10, :2] - run["reference"][10, :2]))
+
+
+def test_modelling_error_once_the_future_is_known(live_run):
+    run, rec = live_run["run"], live_run["rec"]
+    x, y_hat = run["pose"], run["correction"]
+    model = scalar_series(rec, "errors/modelling/xy_mm")
+    # logged at the prediction tick j, only where x_{j+D} exists (the last D ticks have no future)
+    assert sorted(model) == list(range(N - D))
+    for j in range(N - D):
+        want = 1000.0 * np.linalg.norm(y_hat[j, :2] - (x[j + D, :2] - x[j, :2]))
+        assert model[j] == pytest.approx(want, rel=1e-12), j
+    actual_x = scalar_series(rec, "actual_change/x_mm")
+    corr_x = scalar_series(rec, "correction/x_mm")
+    corr_y = scalar_series(rec, "correction/y_mm")
+    assert actual_x[LATE_CORRECTION_TICK] == pytest.approx(
+        1000.0 * (x[LATE_CORRECTION_TICK + D, 0] - x[3, 0])
+    )
+    assert sorted(corr_x) == list(range(N))
+    for j in range(N):
+        assert corr_x[j] == pytest.approx(1000.0 * y_hat[j, 0], rel=1e-12)
+        assert corr_y[j] == pytest.approx(1000.0 * y_hat[j, 1], rel=1e-12)
+
+
+def test_backbone_and_paths_equal_published_points(live_run):
+    run, rec = live_run["run"], live_run["rec"]
+    backbone = strips(rec, "world/arm/backbone")
+    assert sorted(backbone) == list(range(N))
+    for k in range(N):
+        # Rerun stores positions as float32
+        np.testing.assert_array_equal(backbone[k][0], run["shapes"][k].astype(np.float32))
+    tip = strips(rec, "world/tip/path")
+    ref = strips(rec, "world/reference/path")
+    xy = strips(rec, "xy/measured")
+    for k in range(N):
+        prev = max(k - 1, 0)
+        want = np.stack([run["pose"][prev, :3], run["pose"][k, :3]]).astype(np.float32)
+        np.testing.assert_array_equal(tip[k][0], want)
+        want_ref = np.stack([run["reference"][prev, :3], run["reference"][k, :3]]).astype(np.float32)
+        np.testing.assert_array_equal(ref[k][0], want_ref)
+        np.testing.assert_array_equal(xy[k][0][:, :2], want[:, :2])
+        np.testing.assert_array_equal(xy[k][0][:, 2], [0.0, 0.0])
+
+
+def test_servos_stats_mode_and_time(live_run):
+    run, rec = live_run["run"], live_run["rec"]
+    for i in (0, 3, 5):
+        cmd = scalar_series(rec, f"servos/command/servo{i}_rad")
+        app = scalar_series(rec, f"servos/applied/servo{i}_rad")
+        assert [cmd[k] for k in range(N)] == run["command"][:, i].tolist()
+        assert [app[k] for k in range(N)] == run["applied"][:, i].tolist()
+    size = scalar_series(rec, "predictor/dictionary_size")
+    var = scalar_series(rec, "predictor/mean_variance")
+    lag = scalar_series(rec, "predictor/training_lag_ticks")
+    assert size == {k: float(k) for k in range(N)}
+    assert lag == {k: float(D) for k in range(N)}
+    assert var[20] == pytest.approx(2e-3)
+    # the mode is logged when it changes
+    modes = rec["controller/mode"]["text"]
+    assert {k: v[0][0] for k, v in modes.items()} == {0: "mode: fresh", 10: "mode: stale", 15: "mode: fresh"}
+    assert rec["run/events"]["text"][0][0][0] == "run run-1: start at tick 0"
+    times = read_times(live_run["rrd"], "errors/tracking/xy_mm")
+    assert all(times[k] == pytest.approx(k * DT, abs=1e-9) for k in range(N))
+
+
+def test_blueprint_is_in_the_file(live_run):
+    assert len(RrdReader(live_run["rrd"]).blueprints()) == 1
+
+
+# ---------------------------------------------------------------------------------------------------
+# RunLogger alone
+
+
+def memory_logger(**kwargs) -> tuple[rr.RecordingStream, RunLogger]:
+    rec = rr.RecordingStream("softsmith-test")
+    rec.memory_recording()  # a sink that writes nowhere useful: these tests look at the logger's state
+    return rec, RunLogger(rec, **kwargs)
+
+
+def test_logger_rejects_bad_input_and_keeps_its_state():
+    _, logger = memory_logger(delay_ticks=D)
+    pose = Pose.from_vector(0, 0, np.zeros(6))
+    logger.log("pose", pose)
+    before = (dict(logger.logged), dict(logger._pose_m), logger._newest_tick)
+    with pytest.raises(InputError, match="softsmith message"):
+        logger.log("pose", np.zeros(6))
+    with pytest.raises(InputError, match="carries Pose"):
+        logger.log("pose", Correction(1, 0, np.zeros(6), np.zeros(6), True))
+    with pytest.raises(InputError, match="unknown stream"):
+        logger.log("tracker", Pose.from_vector(1, 0, np.zeros(6)))
+    assert (dict(logger.logged), dict(logger._pose_m), logger._newest_tick) == before
+    with pytest.raises(ConfigError):
+        RunLogger(rr.RecordingStream("x"), dt_s=float("nan"))
+    with pytest.raises(ConfigError):
+        RunLogger(rr.RecordingStream("x"), delay_ticks=0)
+
+
+def test_logger_restart_clears_the_pairing_buffers():
+    _, logger = memory_logger(delay_ticks=D, history_ticks=16)
+    for k in range(100):
+        logger.log("pose", Pose.from_vector(k, 0, np.zeros(6)))
+    assert len(logger._pose_m) <= 2 * 16 + 1  # pruned, bounded
+    logger.log("pose", Pose.from_vector(2, 0, np.zeros(6)))  # far behind: a restarted run
+    assert list(logger._pose_m) == [2]
+    logger.log("run_control", RunControl(0, 0, "start", "r2"))
+    assert logger._pose_m == {}
+
+
+# ---------------------------------------------------------------------------------------------------
+# a whole Trace with send_columns, and the same run message by message
+
+
+def make_trace(run: dict[str, np.ndarray]) -> Trace:
+    n = len(run["pose"])
+    trace = Trace.allocate(n, meta={"method": "ldn3", "gain": "medium", "delay_ticks": D})
+    trace.t_s[:] = np.arange(n) * DT
+    trace.pose[:] = run["pose"]
+    trace.reference[:] = run["reference"]
+    trace.correction[:] = run["correction"]
+    trace.command_rad[:] = run["command"]
+    trace.applied_rad[:] = run["applied"]
+    trace.fill_targets(D)
+    return trace
+
+
+def test_log_trace_round_trip_matches_the_live_stream(tmp_path):
+    run = synthetic_run(n=30, seed=11)
+    trace = make_trace(run)
+    rec_t = rr.RecordingStream("softsmith-trace")
+    rec_t.set_sinks(rr.FileSink(tmp_path / "trace.rrd"), default_blueprint=make_blueprint())
+    RunLogger(rec_t, dt_s=DT, delay_ticks=D).log_trace(trace)
+    rec_t.disconnect()
+    got = read_rrd(tmp_path / "trace.rrd")
+
+    # oracle 1: the trace's own arrays
+    model = scalar_series(got, "errors/modelling/xy_mm")
+    assert sorted(model) == list(range(30 - D))
+    want = 1000.0 * np.linalg.norm((trace.correction - trace.target)[: 30 - D, :2], axis=1)
+    np.testing.assert_allclose([model[j] for j in range(30 - D)], want, rtol=1e-12)
+    exy = scalar_series(got, "errors/tracking/xy_mm")
+    np.testing.assert_allclose(
+        [exy[k] for k in range(30)],
+        1000.0 * np.linalg.norm((trace.pose - trace.reference)[:, :2], axis=1),
+        rtol=1e-12,
+    )
+    tip = strips(got, "world/tip/path")
+    np.testing.assert_array_equal(tip[7][0], trace.pose[6:8, :3].astype(np.float32))
+    cmd = scalar_series(got, "servos/command/servo2_rad")
+    assert [cmd[k] for k in range(30)] == trace.command_rad[:, 2].tolist()
+    assert '"method": "ldn3"' in static_text(tmp_path / "trace.rrd", "run/meta")
+    times = read_times(tmp_path / "trace.rrd", "errors/tracking/xy_mm")
+    assert times[29] == pytest.approx(29 * DT)
+
+    # oracle 2: the same run message by message gives the same values on every shared entity
+    rec_l = rr.RecordingStream("softsmith-live")
+    rec_l.set_sinks(rr.FileSink(tmp_path / "live.rrd"))
+    live = RunLogger(rec_l, dt_s=DT, delay_ticks=D)
+    topics_kind = {v: k for k, v in TOPICS.streams().items()}
+    for key, payload in messages(run):
+        live.log(topics_kind[key], decode_any(payload))
+    rec_l.disconnect()
+    got_live = read_rrd(tmp_path / "live.rrd")
+    for entity in (
+        "errors/tracking/x_mm",
+        "errors/tracking/xy_mm",
+        "errors/modelling/xy_mm",
+        "correction/y_mm",
+        "actual_change/x_mm",
+        "servos/applied/servo4_rad",
+    ):
+        a, b = scalar_series(got, entity), scalar_series(got_live, entity)
+        assert sorted(a) == sorted(b), entity
+        np.testing.assert_allclose(
+            [a[k] for k in sorted(a)], [b[k] for k in sorted(b)], rtol=1e-12, atol=1e-12
+        )
+    for entity in ("world/tip/path", "world/reference/path", "xy/reference"):
+        a, b = strips(got, entity), strips(got_live, entity)
+        assert sorted(a) == sorted(b)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_log_trace_rejects_a_bad_trace():
+    _, logger = memory_logger()
+    trace = make_trace(synthetic_run(n=10))
+    trace.pose[3, 0] = np.nan
+    with pytest.raises(InputError, match="pose"):
+        logger.log_trace(trace)
+    trace = make_trace(synthetic_run(n=10))
+    trace.reference = trace.reference[:, :3]
+    with pytest.raises(InputError, match="shapes"):
+        logger.log_trace(trace)
+
+
+# ---------------------------------------------------------------------------------------------------
+# parameters
+
+
+def test_params_validation():
+    VizParams()
+    for bad in (
+        {"dt_s": float("nan")},
+        {"dt_s": 0.0},
+        {"grpc_port": 70000},
+        {"web_port": -1},
+        {"robot": "a/b"},
+        {"delay_ticks": 0},
+        {"queue_capacity": 0},
+        {"history_ticks": 7},
+        {"serve_grpc": "yes"},
+        {"grpc_port": True},
+    ):
+        with pytest.raises(ConfigError):
+            VizParams(**bad)
+    with pytest.raises(ConfigError, match="nothing to show"):
+        run_viz(MemoryBus(), VizParams(), threading.Event())
+
+
+def test_port_in_use_is_a_bus_error():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        with pytest.raises(BusError, match="not free"):
+            loopback_port(s.getsockname()[1])
+
+
+# ---------------------------------------------------------------------------------------------------
+# serving on loopback
+
+
+def _listen_addresses(port: int) -> set[str]:
+    """Local addresses (hex, /proc/net/tcp{,6} notation) listening on ``port``."""
+    found = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(name).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            fields = line.split()
+            addr, hex_port = fields[1].rsplit(":", 1)
+            if fields[3] == "0A" and int(hex_port, 16) == port:  # 0A = LISTEN
+                found.add(addr)
+    return found
+
+
+def test_serve_binds_loopback_only(tmp_path):
+    bus = MemoryBus()
+    pub = bus.session()
+    thread, stop, result = start_viz(bus, VizParams(serve_grpc=True))
+    try:
+        assert pub.wait_alive([TOPICS.alive("viz")], 30.0), "viz never became alive"
+        urls = query_config(pub)["urls"]
+        grpc_port = int(urls["grpc"].split(":")[-1].split("/")[0])
+        web_port = int(urls["web"].split(":")[2].split("/")[0])
+        assert urls["grpc"] == f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        for port in (grpc_port, web_port):
+            assert _listen_addresses(port) == {"0100007F"}, f"port {port} listens beyond 127.0.0.1"
+        with urllib.request.urlopen(urls["web"].split("?")[0], timeout=5) as reply:
+            assert b"<html" in reply.read(4096).lower()
+    finally:
+        counters = stop_viz(thread, stop, result)
+    assert counters.received == 0
+    assert not _listen_addresses(web_port), "the web viewer outlived the service"
+
+
+class DevTools:
+    """The smallest Chrome DevTools Protocol client: one websocket (RFC 6455), text frames, no extras."""
+
+    def __init__(self, ws_url: str):
+        hostport, path = ws_url.split("//", 1)[1].split("/", 1)
+        host, port = hostport.rsplit(":", 1)
+        self.sock = socket.create_connection((host, int(port)), timeout=60)
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.sock.sendall(
+            f"GET /{path} HTTP/1.1\r\nHost: {hostport}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
+        )
+        head = b""
+        while b"\r\n\r\n" not in head:
+            head += self.sock.recv(4096)
+        head, self.buf = head.split(b"\r\n\r\n", 1)
+        assert b" 101 " in head.split(b"\r\n")[0], head
+        self.last_id = 0
+
+    def _exact(self, n: int) -> bytes:
+        while len(self.buf) < n:
+            chunk = self.sock.recv(1 << 20)
+            if not chunk:
+                raise ConnectionError("devtools websocket closed")
+            self.buf += chunk
+        out, self.buf = self.buf[:n], self.buf[n:]
+        return out
+
+    def _message(self) -> bytes:
+        parts = []
+        while True:
+            b0, b1 = self._exact(2)
+            n = b1 & 0x7F
+            if n == 126:
+                n = struct.unpack(">H", self._exact(2))[0]
+            elif n == 127:
+                n = struct.unpack(">Q", self._exact(8))[0]
+            parts.append(self._exact(n))
+            if b0 & 0x80:  # FIN
+                return b"".join(parts)
+
+    def call(self, method: str, **params) -> dict:
+        self.last_id += 1
+        data = json.dumps({"id": self.last_id, "method": method, "params": params}).encode()
+        n = len(data)
+        length = bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + struct.pack(">H", n)
+        mask = os.urandom(4)  # client frames must be masked
+        self.sock.sendall(b"\x81" + length + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
+        while True:
+            reply = json.loads(self._message())
+            if reply.get("id") == self.last_id:
+                if "error" in reply:
+                    raise RuntimeError(f"{method}: {reply['error']}")
+                return reply["result"]
+
+
+def saturated_pixels(png: bytes) -> tuple[int, int]:
+    """Strongly coloured pixels (plot lines, paths) in the left and right halves of a screenshot; the
+    loading screen and an empty viewer are grey."""
+    import io
+
+    import matplotlib.image
+
+    img = matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3]
+    sat = (img.max(axis=2) - img.min(axis=2)) > 0.3
+    half = img.shape[1] // 2
+    return int(sat[:, :half].sum()), int(sat[:, half:].sum())
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is not installed")
+def test_web_viewer_renders_in_headless_chromium(tmp_path):
+    """The web viewer served by the service, with the blueprint and a logged run, rendered by headless
+    chromium: both halves of the layout (3-D/XY views left, time series right) show coloured data."""
+    rec = rr.RecordingStream("softsmith-render")
+    server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=loopback_port())
+    rec.set_sinks(server, default_blueprint=make_blueprint())
+    logger = RunLogger(rec, dt_s=DT, delay_ticks=D)
+    kinds = {v: k for k, v in TOPICS.streams().items()}
+    for key, payload in messages(synthetic_run(n=300)):
+        logger.log(kinds[key], decode_any(payload))
+    rec.flush()
+    web = WebViewer(server.uri, loopback_port())
+    devtools_port = loopback_port()
+    browser = subprocess.Popen(
+        ["chromium", "--headless=new", "--no-sandbox", "--disable-background-networking",
+         "--enable-unsafe-swiftshader", "--remote-debugging-address=127.0.0.1",
+         f"--remote-debugging-port={devtools_port}", f"--user-data-dir={tmp_path / 'profile'}",
+         "--window-size=1600,1000", "about:blank"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 90.0
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{devtools_port}/json/list", timeout=2) as r:
+                    page = next(t for t in json.load(r) if t["type"] == "page")
+                break
+            except (OSError, StopIteration):
+                assert time.monotonic() < deadline, "chromium did not open its devtools port"
+                time.sleep(0.2)
+        tools = DevTools(page["webSocketDebuggerUrl"])
+        tools.call("Page.navigate", url=web.url)
+        # the Wasm viewer takes a while on a software rasteriser: poll screenshots, no fixed sleep
+        left = right = 0
+        while time.monotonic() < deadline:
+            time.sleep(1.0)
+            try:
+                png = base64.b64decode(tools.call("Page.captureScreenshot", format="png")["data"])
+            except RuntimeError:  # "not attached to an active page" while the page is loading
+                continue
+            left, right = saturated_pixels(png)
+            if left > 500 and right > 2000:
+                break
+        (tmp_path / "viewer.png").write_bytes(png)
+    finally:
+        browser.terminate()
+        browser.wait(timeout=10)
+        web.stop()
+        rec.disconnect()
+    assert left > 500 and right > 2000, f"viewer looks blank: {left} / {right} coloured pixels"
+
+
+# ---------------------------------------------------------------------------------------------------
+# the CLI entry point over real Zenoh, in a subprocess (signals and session closing matter there)
+
+
+def test_cli_subprocess_over_zenoh(tmp_path):
+    port = loopback_port()
+    rrd = tmp_path / "cli.rrd"
+    env = dict(
+        os.environ,
+        SOFTSMITH_ZENOH_MODE="peer",
+        SOFTSMITH_ZENOH_LISTEN=f"tcp/127.0.0.1:{port}",
+        SOFTSMITH_ZENOH_CONNECT="",
+        PYTHONPATH=str(ROOT),
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.viz.service", "--rrd", str(rrd)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        with ZenohBus(
+            BusConfig(mode="peer", connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_ms=-1)
+        ) as bus:
+            deadline = time.monotonic() + 20.0
+            while not bus.alive(TOPICS.alive("viz")):
+                assert proc.poll() is None, proc.communicate()
+                assert time.monotonic() < deadline, "viz never became alive"
+                time.sleep(0.05)
+            probe = bus.publisher(f"{TOPICS.prefix}/probe/x")
+            # warm up the route: probes (counted as unknown keys) until one is seen
+            while query_config(bus)["counters"]["received"] == 0:
+                probe.put(b"probe")
+                assert time.monotonic() < deadline, "no probe reached viz"
+                time.sleep(0.02)
+            seen = query_config(bus)["counters"]["received"]
+            pose_pub = bus.publisher(TOPICS.pose)
+            state_pub = bus.publisher(TOPICS.controller_state)
+            x = np.array([0.01, 0.02, -0.4, 0.0, 0.0, 0.0])
+            r = np.array([0.015, 0.01, -0.4, 0.0, 0.0, 0.0])
+            for k in range(5):
+                pose_pub.put(encode(Pose.from_vector(k, 0, x)))
+                state_pub.put(encode(ControllerState(k, 0, r, x - r, x, "baseline")))
+            cfg = wait_received(bus, seen + 10)
+            assert cfg["counters"]["received"] == seen + 10
+            assert cfg["counters"]["logged"] == 10
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["viz"]["logged"] == 10
+    exy = scalar_series(read_rrd(rrd), "errors/tracking/xy_mm")
+    assert exy == {k: pytest.approx(1000.0 * np.hypot(0.005, 0.01)) for k in range(5)}
