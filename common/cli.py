@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "viz": ("services.viz.service", "viz", "Rerun viewer: the bus to an .rrd file and/or a web viewer on 127.0.0.1"),
     "sim": ("services.sim.service", "sim", "the simulated arm on the bus (lockstep or real time)"),
     "predictor": ("services.predictor.service", "predictor", "the learned Smith predictor on the bus"),
+    "controller": ("services.controller.service", "controller", "the STSMC controller on the bus"),
     "study": ("experiments.study", "study", "run or resume the study grid: statistics, REPORT.md, figures, results.csv"),
 }
 

@@ -10,7 +10,8 @@ One tick k (t_k = k dt), exactly the order the distributed system runs in:
 5. the arm applies u_k (clipped to the servo limits) and returns x_{k+1}; u_k enters its delay FIFO and
    first shows in x_{k+D}.
 
-The trace records row k after step 4; targets x_{k+D} - x_k are filled at the end from the measured poses.
+The pose is taken as the tracker message carries it (see :func:`as_transmitted`). The trace records row
+k after step 4; targets x_{k+D} - x_k are filled at the end from the measured poses.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from common.messages import Pose
 from experiments.config import GAIN_CHOICES, METHOD_CHOICES, ExperimentConfig, check_choice
 from experiments.metrics import RunMetrics, run_metrics
 from experiments.trace import Trace
@@ -29,6 +31,11 @@ from services.controller.sindy import SindyModel
 from services.controller.trajectories import make_trajectory
 from services.predictor.smith import LearnedSmithPredictor
 from services.sim.arm import Arm
+
+
+def as_transmitted(x: np.ndarray) -> np.ndarray:
+    """x after a round trip through the Pose message (its orientation travels as a quaternion)."""
+    return Pose.from_vector(0, 0, x).to_vector()
 
 
 @dataclass(frozen=True)
@@ -69,7 +76,7 @@ def build_parts(config: ExperimentConfig, *, method: str, gain: str, seed: int, 
     arm = Arm(config.arm, seed=seed)
     model = model or SindyModel.load(config.model.resolved())
     x0 = arm.reset()
-    trajectory = make_trajectory(config.trajectory, x0)
+    trajectory = make_trajectory(config.trajectory, as_transmitted(x0))
     params = replace(config.controller, gain_factor_k1=GAIN_FACTORS[gain])
     controller = Controller(
         model, params, trajectory, dt_s=dt_s, lower_rad=arm.servo_lower_rad, upper_rad=arm.servo_upper_rad
@@ -101,8 +108,8 @@ def run_experiment(
     arm, observer, controller, predictor = parts.arm, parts.observer, parts.controller, parts.predictor
     dt_s = config.arm.dt_s
     u_rest = arm.initial_command_rad
-    observer.reset(x)
-    controller.reset(u_rest, x)
+    observer.reset(as_transmitted(x))
+    controller.reset(u_rest, as_transmitted(x))
     if predictor is not None:
         predictor.reset(u_rest)
     meta = {
@@ -119,6 +126,9 @@ def run_experiment(
     true_x = arm.true_pose.copy()
     u_prev = u_rest
     for k in range(parts.n_ticks):
+        # The pose as the tracker message carries it (rotation vector -> quaternion -> rotation vector),
+        # so this loop and the distributed one see bit-identical inputs.
+        x = as_transmitted(x)
         xdot = observer.step(x)
         correction = None
         if predictor is not None:

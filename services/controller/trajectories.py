@@ -213,3 +213,42 @@ def make_trajectory(params: TrajectoryParams, center_pose: ArrayLike) -> Traject
     if center.shape != (6,) or not np.isfinite(center).all():
         raise ConfigError(f"center_pose must be a finite (6,) vector, got {center_pose!r}")
     return _CLASSES[params.name](params, center)
+
+
+class StreamedReference:
+    """An external reference stream (e.g. a hand tracker guiding the arm), held when it goes stale.
+
+    ``update(t_s, pose, rate)`` stores the newest sample; ``sample(t_s)`` returns it extrapolated
+    r(t) = pose + rate (t - t_sample) while it is younger than ``stale_after_s``, and afterwards holds
+    the last extrapolated pose with zero rate (so the arm stops where the guide left it). Before the
+    first sample it holds ``hold_pose``.
+    """
+
+    def __init__(self, hold_pose: np.ndarray, *, stale_after_s: float = 0.2) -> None:
+        if not stale_after_s > 0:
+            raise ConfigError(f"stale_after_s must be > 0, got {stale_after_s}")
+        self.stale_after_s = stale_after_s
+        self._pose = np.array(hold_pose, dtype=float)
+        self._rate = np.zeros(self._pose.shape)
+        self._t_s: float | None = None
+        self.stale = True
+
+    def update(self, t_s: float, pose: np.ndarray, rate: np.ndarray) -> None:
+        pose = np.asarray(pose, dtype=float)
+        rate = np.asarray(rate, dtype=float)
+        if pose.shape != self._pose.shape or rate.shape != self._pose.shape:
+            raise InputError(f"reference pose and rate must have shape {self._pose.shape}")
+        if not (np.isfinite(pose).all() and np.isfinite(rate).all()):
+            raise InputError("reference contains NaN or Inf")
+        self._pose, self._rate, self._t_s = pose.copy(), rate.copy(), float(t_s)
+
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._t_s is None:
+            self.stale = True
+            return self._pose.copy(), np.zeros(self._pose.shape)
+        age = t_s - self._t_s
+        if age <= self.stale_after_s:
+            self.stale = False
+            return self._pose + self._rate * max(age, 0.0), self._rate.copy()
+        self.stale = True
+        return self._pose + self._rate * self.stale_after_s, np.zeros(self._pose.shape)

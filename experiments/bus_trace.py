@@ -1,0 +1,79 @@
+"""Rebuild a run's :class:`~experiments.trace.Trace` from the messages it put on the bus.
+
+Used by ``softsmith up`` (from the recorder's MCAP file) and by the equivalence tests: row k of the
+trace takes ``tracker/pose`` of tick k (x_k), ``controller/state`` of tick k (r_k, x_p,k), ``servos/command``
+and ``servos/applied`` of tick k and ``predictor/correction`` of tick k. ``true_pose`` is not on the bus
+(the sim keeps it) and is filled with the measured pose. Rows stop at the last tick that has a pose, a
+command and a controller state; a tick missing in the middle is an error (the recording lost data).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from common import messages as msg
+from common.errors import RecordingError
+from common.topics import Topics
+from experiments.metrics import run_metrics
+from experiments.trace import Trace
+
+
+def trace_from_messages(
+    items: Iterable[tuple[str, bytes]], *, topics: Topics, meta: dict, delay_ticks: int, dt_s: float
+) -> Trace:
+    poses: dict[int, np.ndarray] = {}
+    commands: dict[int, np.ndarray] = {}
+    applied: dict[int, np.ndarray] = {}
+    corrections: dict[int, msg.Correction] = {}
+    states: dict[int, msg.ControllerState] = {}
+    keys = {topics.pose: "pose", topics.servo_command: "command", topics.servo_applied: "applied",
+            topics.correction: "correction", topics.controller_state: "state"}
+    counter = msg.DecodeCounter()
+    for key, payload in items:
+        kind = keys.get(key)
+        if kind is None:
+            continue
+        m = counter.decode_any(payload)
+        if m is None:
+            continue
+        if kind == "pose" and isinstance(m, msg.Pose):
+            poses[m.tick] = m.to_vector()
+        elif kind == "command" and isinstance(m, msg.ServoCommand):
+            commands[m.tick] = m.goal_rad
+        elif kind == "applied" and isinstance(m, msg.ServoApplied):
+            applied[m.tick] = m.goal_rad
+        elif kind == "correction" and isinstance(m, msg.Correction):
+            corrections[m.tick] = m
+        elif kind == "state" and isinstance(m, msg.ControllerState):
+            states[m.tick] = m
+    complete = sorted(set(poses) & set(commands) & set(states))
+    if not complete:
+        raise RecordingError("no tick with a pose, a command and a controller state: missing topics?")
+    n = complete[-1] + 1
+    missing = [k for k in range(n) if k not in poses or k not in commands or k not in states]
+    if missing:
+        raise RecordingError(f"{len(missing)} ticks lack a pose, command or state (first: {missing[:5]})")
+    tr = Trace.allocate(n, meta)
+    for k in range(n):
+        tr.t_s[k] = k * dt_s
+        tr.pose[k] = poses[k]
+        tr.true_pose[k] = poses[k]
+        tr.command_rad[k] = commands[k]
+        tr.applied_rad[k] = applied.get(k, commands[k])
+        tr.reference[k] = states[k].reference
+        tr.predicted_pose[k] = states[k].predicted_pose
+        c = corrections.get(k)
+        if c is not None and states[k].mode != "baseline":
+            tr.correction[k] = c.delta_pose
+            tr.correction_var[k] = c.variance
+    tr.fill_targets(delay_ticks)
+    tr.meta["modes"] = {mode: sum(1 for s in states.values() if s.mode == mode) for mode in
+                        ("fresh", "stale", "none", "baseline")}
+    tr.meta["rejected_messages"] = counter.rejected
+    return tr
+
+
+def metrics_of(trace: Trace):
+    return run_metrics(trace, float(trace.meta.get("transient_end_s", 22.3)), learned=trace.meta["method"] != "baseline")

@@ -1,0 +1,83 @@
+"""The sim, predictor and controller services in lockstep on an in-memory bus equal the in-process loop."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from common import messages as msg
+from common.bus import MemoryBus, MemoryHub
+from common.topics import Topics
+from experiments.bus_trace import trace_from_messages
+from experiments.closed_loop import run_experiment
+from experiments.config import load_experiment_config
+from services.controller.service import ControllerService
+from services.predictor.service import PredictorService
+from services.sim.service import SimService
+
+DURATION_S = 4.0
+
+
+def run_on_memory_bus(config, method: str, gain: str, seed: int):
+    topics = Topics("t0")
+    hub = MemoryHub()
+    spy = MemoryBus(hub)
+    everything = spy.queue(topics.all(), 100_000)
+    n_ticks = int(round(config.protocol.duration_s / config.arm.dt_s))
+    services = [SimService(MemoryBus(hub), config, seed=seed, lockstep=True, n_ticks=n_ticks, topics=topics),
+                ControllerService(MemoryBus(hub), config, gain=gain, use_predictor=method != "baseline",
+                                  lockstep=True, topics=topics)]
+    if method != "baseline":
+        services.append(PredictorService(MemoryBus(hub), config, method=method, lockstep=True, topics=topics))
+    spy.publisher(topics.run_control).put(msg.encode(msg.RunControl(0, 0, "start", "test")))
+    sim = services[0]
+    deadline = time.monotonic() + 60
+    while not sim.finished:
+        assert time.monotonic() < deadline, "lockstep run stalled"
+        for s in services:
+            s.poll(time.monotonic())
+    for s in services:
+        s.close()
+    meta = {"method": method, "gain": gain, "seed": seed, "transient_end_s": 22.3}
+    return trace_from_messages(everything.drain(), topics=topics, meta=meta,
+                               delay_ticks=config.arm.delay_ticks, dt_s=config.arm.dt_s), services
+
+
+@pytest.mark.parametrize("method", ["baseline", "ldn3"])
+def test_lockstep_services_equal_the_in_process_loop(method):
+    config = load_experiment_config([], [f"protocol.duration_s={DURATION_S}"])
+    ref = run_experiment(config, method=method, gain="high", seed=3).trace
+    got, services = run_on_memory_bus(config, method, "high", 3)
+    assert len(got) == len(ref)
+    for name in ("pose", "command_rad", "applied_rad", "reference", "predicted_pose", "correction"):
+        diff = np.max(np.abs(getattr(got, name) - getattr(ref, name)))
+        assert diff <= 1e-12, f"{name} differs by {diff}"
+    modes = got.meta["modes"]
+    assert modes == ({"fresh": 0, "stale": 0, "none": 0, "baseline": len(got)} if method == "baseline"
+                     else {"fresh": len(got), "stale": 0, "none": 0, "baseline": 0})
+
+
+def test_controller_falls_back_when_the_predictor_is_silent():
+    """No predictor answers: after the wait each tick is commanded with mode 'none' (the baseline law)."""
+    import services.controller.service as cs
+
+    config = load_experiment_config([], ["protocol.duration_s=0.2"])
+    topics = Topics("t1")
+    hub = MemoryHub()
+    spy = MemoryBus(hub)
+    states = spy.queue(topics.controller_state, 1000)
+    n_ticks = 10
+    sim = SimService(MemoryBus(hub), config, seed=0, lockstep=True, n_ticks=n_ticks, topics=topics)
+    ctl = ControllerService(MemoryBus(hub), config, gain="low", use_predictor=True, lockstep=False, topics=topics)
+    spy.publisher(topics.run_control).put(msg.encode(msg.RunControl(0, 0, "start", "t")))
+    sim.lockstep = True
+    deadline = time.monotonic() + 10
+    while not sim.finished and time.monotonic() < deadline:
+        sim.poll(time.monotonic())
+        ctl.poll(time.monotonic())
+    assert sim.finished
+    modes = [msg.decode(p, msg.ControllerState).mode for _k, p in states.drain()]
+    assert modes == ["none"] * n_ticks
+    assert cs.CORRECTION_WAIT_S < 0.02  # the fallback happens within one tick
