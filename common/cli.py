@@ -26,7 +26,10 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "sim": ("services.sim.service", "sim", "the simulated arm on the bus (lockstep or real time)"),
     "predictor": ("services.predictor.service", "predictor", "the learned Smith predictor on the bus"),
     "controller": ("services.controller.service", "controller", "the STSMC controller on the bus"),
-    "study": ("experiments.study", "study", "run or resume the study grid: statistics, REPORT.md, figures, results.csv"),
+    "recorder": ("services.recorder.service", "recorder", "record the robot's namespace to MCAP"),
+    "replay": ("services.recorder.service", "replay", "publish an MCAP recording on the bus again"),
+    "up": ("experiments.launcher", "up", "bring up router + services, run the protocol, collect the results"),
+    "study": ("experiments.study", "study", "run or resume the study: statistics, REPORT.md, figures, results.csv"),
 }
 
 
@@ -43,6 +46,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="softsmith", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_module, help_text) in PASSTHROUGH.items():
+        sub.add_parser(name, help=help_text, add_help=False)
     for name, (module, func, help_text) in COMMANDS.items():
         if only is None or name == only:
             _register(sub, name, module, func, help_text)
@@ -51,8 +56,20 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+# subcommands with their own argparse ``main(argv)``
+PASSTHROUGH: dict[str, tuple[str, str]] = {
+    "router": ("common.router", "a Python Zenoh router (explicit endpoints, multicast scouting off)"),
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PASSTHROUGH:
+        try:
+            return int(importlib.import_module(PASSTHROUGH[argv[0]][0]).main(argv[1:]) or 0)
+        except SoftsmithError as exc:
+            print(f"softsmith {argv[0]}: error: {exc}", file=sys.stderr)
+            return 2
     # Register only the chosen subcommand fully (its module import may be heavy).
     chosen = next((a for a in argv if a in COMMANDS), None)
     parser = build_parser(only=chosen)

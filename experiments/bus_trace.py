@@ -76,4 +76,5 @@ def trace_from_messages(
 
 
 def metrics_of(trace: Trace):
-    return run_metrics(trace, float(trace.meta.get("transient_end_s", 22.3)), learned=trace.meta["method"] != "baseline")
+    learned = trace.meta["method"] != "baseline"
+    return run_metrics(trace, float(trace.meta.get("transient_end_s", 22.3)), learned=learned)

@@ -34,7 +34,7 @@ def run_on_memory_bus(config, method: str, gain: str, seed: int):
     spy.publisher(topics.run_control).put(msg.encode(msg.RunControl(0, 0, "start", "test")))
     sim = services[0]
     deadline = time.monotonic() + 60
-    while not sim.finished:
+    while not sim.done:
         assert time.monotonic() < deadline, "lockstep run stalled"
         for s in services:
             s.poll(time.monotonic())
@@ -74,10 +74,10 @@ def test_controller_falls_back_when_the_predictor_is_silent():
     spy.publisher(topics.run_control).put(msg.encode(msg.RunControl(0, 0, "start", "t")))
     sim.lockstep = True
     deadline = time.monotonic() + 10
-    while not sim.finished and time.monotonic() < deadline:
+    while not sim.done and time.monotonic() < deadline:
         sim.poll(time.monotonic())
         ctl.poll(time.monotonic())
-    assert sim.finished
+    assert sim.done
     modes = [msg.decode(p, msg.ControllerState).mode for _k, p in states.drain()]
     assert modes == ["none"] * n_ticks
     assert cs.CORRECTION_WAIT_S < 0.02  # the fallback happens within one tick

@@ -13,9 +13,10 @@ u_k sent at tick k)::
 so that an exact model and an exact inversion give e_dot = -v_SMC. (f here is the model's f minus the
 rate bias b = f(x0) + h(x0, u0) measured at the rest pose the run starts from, see :meth:`reset`: a
 first-order model identified on one arm predicts a drift of several cm/s at the rest point of another
-arm whose equilibrium sits a few mm away, which the STSMC would otherwise have to integrate away.) f and h are evaluated at the
-*predicted* pose x_p: that is the Smith-predictor idea (the controller acts as if the delay were not
-there, on the pose the arm will have when u_k takes effect); with no correction x_p = x_k.
+arm whose equilibrium sits a few mm away, which the STSMC would otherwise have to integrate away.)
+
+f and h are evaluated at the *predicted* pose x_p: that is the Smith-predictor idea (the controller acts
+as if the delay were not there, on the pose the arm will have when u_k takes effect); with no correction x_p = x_k.
 
 Gains: ``gain_factor_k1`` multiplies k1 only, as in the paper (Section V-B): low = 1, medium = 2,
 high = 3 (:data:`GAIN_FACTORS`).

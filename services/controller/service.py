@@ -168,7 +168,8 @@ class ControllerService:
         self._last_command = payload
         self._last_tick = k
         self.modes[mode] += 1
-        self._state_pub.put(msg.encode(msg.ControllerState(k, stamp, out.reference, out.error, out.predicted_pose, mode)))
+        state = msg.ControllerState(k, stamp, out.reference, out.error, out.predicted_pose, mode)
+        self._state_pub.put(msg.encode(state))
 
     def status(self) -> dict[str, Any]:
         return {

@@ -58,7 +58,8 @@ class SimService:
         self.x = self.arm.reset()
         self.k = 0
         self.started = False
-        self.finished = False
+        self.finished = False  # a sim process serves one run and then idles until it is stopped
+        self.done = False
         self.run_id = ""
         self.late_commands = 0
         self.stale_commands = 0
@@ -79,6 +80,9 @@ class SimService:
     def poll(self, now_s: float) -> bool:
         if not self.started:
             return self._wait_start(now_s)
+        if self.done:  # the run is over; stay up (status queries) until stopped
+            self._commands.drain()
+            return False
         busy = self._take_commands()
         if self.lockstep:
             if self._last_command_tick == self.k:
@@ -132,7 +136,7 @@ class SimService:
         self.k += 1
         self.x = st.pose
         if self.k >= self.n_ticks:
-            self.finished = True
+            self.done = True
             self._run_pub.put(msg.encode(msg.RunControl(self.k - 1, stamp, "stop", self.run_id)))
             log.info("sim: run %s done after %d ticks", self.run_id, self.k)
             return
@@ -150,6 +154,7 @@ class SimService:
             "service": self.name,
             "tick": self.k,
             "started": self.started,
+            "done": self.done,
             "lockstep": self.lockstep,
             "n_ticks": self.n_ticks,
             "late_commands": self.late_commands,

@@ -1,0 +1,84 @@
+"""A Zenoh router in a Python process: the default hub of a softsmith deployment.
+
+The PyPI wheel ships no ``zenohd``; a Python session opened in ``mode="router"`` routes clients,
+peers, liveliness and queries just as well. Multicast scouting is off; it listens only on the
+explicit ``tcp/HOST:PORT`` endpoints given.
+
+    softsmith router --listen tcp/127.0.0.1:7447        (or: python -m common.router ...)
+
+SIGINT/SIGTERM close the session cleanly and exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+import zenoh
+
+from common.bus import DEFAULT_ENDPOINT, ENV_LISTEN, BusConfig, zenoh_config
+from common.errors import BusError, ConfigError
+
+log = logging.getLogger("softsmith.router")
+
+
+def run_router(listen: Sequence[str], stop: threading.Event, *, ready: threading.Event | None = None) -> None:
+    """Open a router listening on ``listen``; set ``ready`` once listening; close it when ``stop`` is set.
+
+    Raises ConfigError for a bad endpoint and BusError if the session cannot be opened (port taken).
+    """
+    config = BusConfig(mode="router", connect=(), listen=tuple(listen), multicast_scouting=False)
+    try:
+        session = zenoh.open(zenoh_config(config))
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot open the router on {list(listen)}: {exc}") from exc
+    try:
+        log.info("router %s listening on %s", session.zid(), ", ".join(listen))
+        if ready is not None:
+            ready.set()
+        stop.wait()
+    finally:
+        session.close()
+        log.info("router closed")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``softsmith router [--listen tcp/HOST:PORT ...]``; default from SOFTSMITH_ZENOH_LISTEN or 7447."""
+    parser = argparse.ArgumentParser(prog="softsmith router", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="tcp/HOST:PORT",
+        help=f"endpoint to listen on (repeatable or comma-separated; default ${ENV_LISTEN} or "
+        f"{DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+    raw = args.listen or [os.environ.get(ENV_LISTEN, DEFAULT_ENDPOINT)]
+    listen = [e.strip() for item in raw for e in item.split(",") if e.strip()]
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        run_router(listen, stop)
+    except (ConfigError, BusError) as exc:
+        log.error("%s", exc)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,453 @@
+"""Messages, the msgpack codec and the rotation helpers (oracle: scipy's Rotation)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from common import messages as m
+from common import rotations as rot
+from common.errors import InputError, MessageError
+
+RNG = np.random.default_rng(20240611)
+
+
+# ---------------------------------------------------------------------------------------------------
+# rotations against scipy
+
+
+def _same_quat(q: np.ndarray, ref: np.ndarray, atol: float) -> bool:
+    """Equal up to the sign ambiguity q ~ -q (which only matters at w = 0)."""
+    return bool(np.allclose(q, ref, rtol=0.0, atol=atol) or np.allclose(q, -ref, rtol=0.0, atol=atol))
+
+
+def _random_rotvecs() -> np.ndarray:
+    axes = RNG.normal(size=(400, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate(
+        [
+            RNG.uniform(0.0, math.pi, 300),
+            [0.0, 1e-12, 1e-9, 1e-6, 9.99e-4, 1e-3, 1.001e-3, 1e-2],  # around the series switch
+            math.pi - np.array([1e-12, 1e-9, 1e-6, 1e-3]),  # near pi
+            [math.pi, math.pi + 1e-6, 4.0, 2 * math.pi - 1e-3, 7.0],  # beyond pi
+            RNG.uniform(0.0, 1e-3, 83),
+        ]
+    )
+    return axes * angles[:, None]
+
+
+ROTVECS = _random_rotvecs()
+
+
+def test_rotvec_to_quat_matches_scipy():
+    q = rot.rotvec_to_quat(ROTVECS)
+    ref = Rotation.from_rotvec(ROTVECS).as_quat(canonical=True)
+    assert q.shape == (len(ROTVECS), 4)
+    for qi, ri in zip(q, ref, strict=True):
+        assert _same_quat(qi, ri, 1e-14)
+    assert np.all(q[:, 3] >= 0.0)
+
+
+def test_quat_to_rotvec_matches_scipy():
+    quats = Rotation.from_rotvec(ROTVECS).as_quat()
+    r = rot.quat_to_rotvec(quats)
+    ref = Rotation.from_quat(quats).as_rotvec()
+    for ri, refi in zip(r, ref, strict=True):
+        angle = np.linalg.norm(refi)
+        if abs(angle - math.pi) < 1e-6:  # r and -r are the same rotation at pi
+            assert np.allclose(ri, refi, rtol=0, atol=1e-9) or np.allclose(ri, -refi, rtol=0, atol=1e-9)
+        else:
+            assert np.allclose(ri, refi, rtol=0, atol=1e-13)
+    assert np.all(np.linalg.norm(r, axis=1) <= math.pi + 1e-12)
+
+
+def test_matrix_round_trips_match_scipy():
+    rs = Rotation.from_rotvec(ROTVECS)
+    mats = rot.quat_to_matrix(rs.as_quat())
+    assert np.allclose(mats, rs.as_matrix(), rtol=0, atol=1e-14)
+    assert np.allclose(rot.rotvec_to_matrix(ROTVECS), rs.as_matrix(), rtol=0, atol=1e-14)
+    q = rot.matrix_to_quat(rs.as_matrix())
+    ref = Rotation.from_matrix(rs.as_matrix()).as_quat(canonical=True)
+    for qi, ri in zip(q, ref, strict=True):
+        assert _same_quat(qi, ri, 1e-13)
+    # back to the matrix: the same rotation even where the quaternion sign is ambiguous
+    back = rot.rotvec_to_matrix(rot.matrix_to_rotvec(rs.as_matrix()))
+    assert np.allclose(back, rs.as_matrix(), rtol=0, atol=1e-12)
+
+
+def test_matrix_to_quat_uses_every_pivot():
+    # 180 deg about x, y, z (trace = -1: the R00/R11/R22 pivots) and identity (trace pivot)
+    for rv in ([math.pi, 0, 0], [0, math.pi, 0], [0, 0, math.pi], [0, 0, 0], [2.0, 2.0, -1.0]):
+        mat = Rotation.from_rotvec(rv).as_matrix()
+        assert _same_quat(rot.matrix_to_quat(mat), Rotation.from_matrix(mat).as_quat(canonical=True), 1e-14)
+
+
+def test_small_angles_keep_relative_precision():
+    r = np.array([1.0, -2.0, 3.0]) * 1e-10
+    q = rot.rotvec_to_quat(r)
+    assert np.allclose(q[:3], r / 2.0, rtol=1e-15, atol=0.0)
+    assert q[3] == 1.0
+    back = rot.quat_to_rotvec(q)
+    assert np.allclose(back, r, rtol=1e-15, atol=0.0)
+    assert np.array_equal(rot.quat_to_rotvec([0.0, 0.0, 0.0, 1.0]), np.zeros(3))
+    # just below the series switch the theta^2 terms matter: relative 1e-15 against the closed form
+    for angle in (5e-4, 9.9e-4):
+        axis = np.array([2.0, -1.0, 0.5]) / np.linalg.norm([2.0, -1.0, 0.5])
+        q = rot.rotvec_to_quat(axis * angle)
+        assert np.allclose(q[:3], axis * math.sin(angle / 2), rtol=2e-16 * 8, atol=0.0)
+        assert np.allclose(rot.quat_to_rotvec(q), axis * angle, rtol=2e-16 * 8, atol=0.0)
+
+
+def test_near_pi_round_trip():
+    axis = np.array([0.3, -0.4, 0.5]) / np.linalg.norm([0.3, -0.4, 0.5])
+    for angle in (math.pi - 1e-9, math.pi - 1e-12, math.pi):
+        r = axis * angle
+        back = rot.quat_to_rotvec(rot.rotvec_to_quat(r))
+        assert np.allclose(back, r, rtol=0, atol=1e-12) or np.allclose(back, -r, rtol=0, atol=1e-12)
+
+
+def test_quat_multiply_and_conjugate_match_scipy():
+    a = Rotation.from_rotvec(ROTVECS[:50])
+    b = Rotation.from_rotvec(ROTVECS[50:100])
+    prod = rot.quat_multiply(a.as_quat(), b.as_quat())
+    assert np.allclose(rot.quat_to_matrix(prod), (a * b).as_matrix(), rtol=0, atol=1e-13)
+    inv = rot.quat_conjugate(a.as_quat())
+    assert np.allclose(rot.quat_to_matrix(inv), a.inv().as_matrix(), rtol=0, atol=1e-13)
+
+
+def test_batch_shapes_are_kept():
+    r = ROTVECS[:24].reshape(2, 3, 4, 3)
+    assert rot.rotvec_to_quat(r).shape == (2, 3, 4, 4)
+    assert rot.rotvec_to_matrix(r).shape == (2, 3, 4, 3, 3)
+    assert rot.matrix_to_rotvec(rot.rotvec_to_matrix(r)).shape == (2, 3, 4, 3)
+
+
+@pytest.mark.parametrize(
+    ("fn", "bad"),
+    [
+        (rot.rotvec_to_quat, [0.0, 0.0]),
+        (rot.rotvec_to_quat, [0.0, np.nan, 0.0]),
+        (rot.quat_to_rotvec, [0.0, 0.0, 0.0, 0.0]),
+        (rot.quat_to_rotvec, [0.0, 0.0, np.inf, 1.0]),
+        (rot.quat_to_matrix, [[1.0, 0.0, 0.0, 0.0]] * 2 + [[0.0, 0.0, 0.0]]),
+        (rot.matrix_to_quat, np.eye(4)),
+        (rot.rotvec_to_quat, "abc"),
+    ],
+)
+def test_rotations_reject_bad_input(fn, bad):
+    with pytest.raises(InputError):
+        fn(bad)
+
+
+# ---------------------------------------------------------------------------------------------------
+# messages
+
+
+def _samples() -> list[m.Message]:
+    v6 = RNG.normal(size=6)
+    return [
+        m.Pose(7, 140_000_000, [0.1, -0.2, 0.35], Rotation.from_rotvec([0.2, 0.1, -0.3]).as_quat()),
+        m.Pose(0, 0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], frame=2, valid=False),
+        m.ServoCommand(8, 160_000_000, RNG.normal(size=6)),
+        m.ServoApplied(8, 160_000_001, RNG.normal(size=6)),
+        m.ServoState(9, 180_000_000, RNG.normal(size=6), True, ""),
+        m.ServoState(9, 180_000_000, RNG.normal(size=6), False, "overload on id 3 \u26a0"),
+        m.Correction(10, 200_000_000, v6, np.abs(RNG.normal(size=6)), True),
+        m.ControllerState(
+            11, 220_000_000, RNG.normal(size=6), RNG.normal(size=6), RNG.normal(size=6), "fresh"
+        ),
+        m.Reference(12, 240_000_000, RNG.normal(size=6), RNG.normal(size=6)),
+        m.PredictorStats(13, 260_000_000, 120, 7, 1.5e-4, 1000, 3),
+        m.ArmShape(14, 280_000_000, RNG.normal(size=(21, 3))),
+        m.ArmShape(14, 280_000_000, [[1, 2, 3]]),
+        m.RunControl(0, 1, "start", "run-0001"),
+        m.RunControl(2**63 - 1, 2**63 - 1, "stop", ""),
+    ]
+
+
+SAMPLES = _samples()
+
+
+def test_every_message_type_has_a_sample():
+    assert {type(s) for s in SAMPLES} == set(m.MESSAGE_TYPES.values())
+    assert set(m.MESSAGE_TYPES) == {c.__name__ for c in m.MESSAGE_TYPES.values()}
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda s: type(s).__name__)
+def test_round_trip_is_exact(msg):
+    data = m.encode(msg)
+    back = m.decode(data, type(msg))
+    assert back == msg
+    assert m.decode_any(data) == msg
+    assert m.encode(back) == data  # bit-exact, including every float
+    for f in dataclasses.fields(msg):
+        a, b = getattr(msg, f.name), getattr(back, f.name)
+        if isinstance(a, np.ndarray):
+            assert a.dtype == np.float64 and a.tobytes() == b.tobytes()
+        else:
+            assert type(a) is type(b) and a == b
+
+
+def test_wire_layout_of_a_pose():
+    pose = m.Pose(3, 42, [1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0], frame=1, valid=True)
+    wire = msgpack.unpackb(m.encode(pose), raw=False)
+    assert wire == {
+        "schema_version": 1,
+        "type": "Pose",
+        "tick": 3,
+        "stamp_ns": 42,
+        "position_m": [1.0, 2.0, 3.0],
+        "orientation_xyzw": [0.0, 0.0, 0.0, 1.0],
+        "frame": 1,
+        "valid": True,
+    }
+    assert all(type(x) is float for x in wire["position_m"])
+    shape = msgpack.unpackb(m.encode(m.ArmShape(0, 0, [[1, 2, 3], [4, 5, 6]])), raw=False)
+    assert shape["points_m"] == [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
+    assert m.SCHEMA_VERSION == 1
+
+
+def test_pose_vector_round_trip_matches_scipy():
+    x6 = np.array([0.1, 0.2, -0.3, 0.4, -1.2, 0.7])
+    pose = m.Pose.from_vector(5, 100, x6, frame=3)
+    assert np.allclose(
+        pose.orientation_xyzw, Rotation.from_rotvec(x6[3:]).as_quat(canonical=True), atol=1e-15
+    )
+    assert np.allclose(pose.to_vector(), x6, atol=1e-15)
+    assert pose.frame == 3 and pose.valid
+    with pytest.raises(MessageError):
+        m.Pose.from_vector(5, 100, x6[:5])
+
+
+def test_pose_quaternion_is_normalised_or_rejected():
+    q = Rotation.from_rotvec([0.3, 0.2, 0.1]).as_quat()
+    near = m.Pose(1, 1, [0, 0, 0], q * (1 + 5e-4))
+    assert abs(np.linalg.norm(near.orientation_xyzw) - 1.0) < 1e-15
+    assert np.allclose(near.orientation_xyzw, q, atol=1e-15)
+    # the decoder normalises too: hand-made payload with a slightly long quaternion
+    wire = m.Pose(1, 1, [0, 0, 0], q).to_wire()
+    wire["orientation_xyzw"] = (q * (1 - 8e-4)).tolist()
+    decoded = m.decode(msgpack.packb(wire), m.Pose)
+    assert abs(np.linalg.norm(decoded.orientation_xyzw) - 1.0) < 1e-15
+    for factor in (1 + 2e-3, 1 - 2e-3, 0.0, 1e300):
+        with pytest.raises(m.MessageRejected) as info:
+            m.Pose(1, 1, [0, 0, 0], q * factor)
+        assert info.value.reason == "value"
+
+
+def test_messages_are_immutable():
+    src = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    cmd = m.ServoCommand(1, 1, src)
+    src[0] = 99.0
+    assert cmd.goal_rad[0] == 1.0  # copied on construction
+    with pytest.raises(ValueError):
+        cmd.goal_rad[0] = 5.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cmd.tick = 2  # type: ignore[misc]
+    assert dataclasses.replace(cmd, tick=2).tick == 2
+    with pytest.raises(TypeError):
+        hash(cmd)
+
+
+def _payload(msg: m.Message, **changes) -> bytes:
+    wire = msg.to_wire()
+    for k, v in changes.items():
+        if v is _DELETE:
+            del wire[k]
+        else:
+            wire[k] = v
+    return msgpack.packb(wire, use_bin_type=True)
+
+
+_DELETE = object()
+POSE = SAMPLES[0]
+STATS = SAMPLES[9]
+NAN6 = [0.0, 0.0, float("nan"), 0.0, 0.0, 0.0]
+
+REJECTIONS = [
+    # (payload, class, reason)
+    (_payload(POSE, schema_version=2), m.Pose, "version"),
+    (_payload(POSE, schema_version=0), m.Pose, "version"),
+    (_payload(POSE, schema_version="1"), m.Pose, "version"),
+    (_payload(POSE, schema_version=True), m.Pose, "version"),
+    (_payload(POSE, schema_version=_DELETE), m.Pose, "version"),
+    (_payload(POSE, type="ServoCommand"), m.Pose, "type_tag"),
+    (_payload(POSE, type=_DELETE), m.Pose, "type_tag"),
+    (m.encode(SAMPLES[2]), m.Pose, "type_tag"),
+    (_payload(POSE, position_m=_DELETE), m.Pose, "missing_field"),
+    (_payload(POSE, tick=_DELETE), m.Pose, "missing_field"),
+    (_payload(POSE, frame=_DELETE), m.Pose, "missing_field"),
+    (_payload(POSE, colour="red"), m.Pose, "extra_field"),
+    (_payload(POSE, position_m=[0.0, 0.0]), m.Pose, "shape"),
+    (_payload(POSE, position_m=[0.0, 0.0, 0.0, 0.0]), m.Pose, "shape"),
+    (_payload(POSE, position_m=[[0.0, 0.0, 0.0]]), m.Pose, "field_type"),
+    (_payload(SAMPLES[10], points_m=[[0.0, 0.0]] * 4), m.ArmShape, "shape"),
+    (_payload(SAMPLES[10], points_m=[[0.0, 0.0, 0.0], [0.0, 0.0]]), m.ArmShape, "shape"),
+    (_payload(SAMPLES[10], points_m=[]), m.ArmShape, "shape"),
+    (_payload(SAMPLES[10], points_m=[0.0, 0.0, 0.0]), m.ArmShape, "field_type"),
+    (_payload(POSE, position_m=[0.0, float("nan"), 0.0]), m.Pose, "non_finite"),
+    (_payload(POSE, position_m=[0.0, float("inf"), 0.0]), m.Pose, "non_finite"),
+    (_payload(SAMPLES[6], variance=NAN6), m.Correction, "non_finite"),
+    (_payload(SAMPLES[2], goal_rad=[float("-inf")] * 6), m.ServoCommand, "non_finite"),
+    (_payload(SAMPLES[10], points_m=[[0.0, 0.0, float("nan")]]), m.ArmShape, "non_finite"),
+    (_payload(STATS, mean_variance=float("nan")), m.PredictorStats, "non_finite"),
+    (_payload(STATS, mean_variance="0.1"), m.PredictorStats, "field_type"),
+    (_payload(STATS, updates=1.0), m.PredictorStats, "field_type"),
+    (_payload(STATS, updates=-1), m.PredictorStats, "value"),
+    (_payload(POSE, tick=True), m.Pose, "field_type"),
+    (_payload(POSE, tick=1.0), m.Pose, "field_type"),
+    (_payload(POSE, tick=-1), m.Pose, "value"),
+    (_payload(POSE, stamp_ns=-5), m.Pose, "value"),
+    (_payload(POSE, stamp_ns="now"), m.Pose, "field_type"),
+    (_payload(POSE, valid=1), m.Pose, "field_type"),
+    (_payload(POSE, frame=None), m.Pose, "field_type"),
+    (_payload(POSE, position_m=[True, 0.0, 0.0]), m.Pose, "field_type"),
+    (_payload(POSE, position_m=["0", 0.0, 0.0]), m.Pose, "field_type"),
+    (_payload(POSE, position_m=b"\x00" * 24), m.Pose, "field_type"),
+    (_payload(POSE, orientation_xyzw=[0.0, 0.0, 0.0, 2.0]), m.Pose, "value"),
+    (_payload(SAMPLES[4], fault=0), m.ServoState, "field_type"),
+    (_payload(SAMPLES[12], command="pause"), m.RunControl, "value"),
+    (_payload(SAMPLES[12], run_id=["x"]), m.RunControl, "field_type"),
+    (msgpack.packb([1, 2, 3]), m.Pose, "not_a_map"),
+    (msgpack.packb("Pose"), m.Pose, "not_a_map"),
+    (b"", m.Pose, "garbage"),
+    (b"\xc1", m.Pose, "garbage"),
+    (b"\x00\x01garbage", m.Pose, "garbage"),
+    (m.encode(POSE) + b"\x00", m.Pose, "garbage"),
+    ("not bytes", m.Pose, "garbage"),
+]
+
+
+@pytest.mark.parametrize(("payload", "cls", "reason"), REJECTIONS)
+def test_each_rejection_path(payload, cls, reason):
+    with pytest.raises(m.MessageRejected) as info:
+        m.decode(payload, cls)
+    assert info.value.reason == reason
+    assert isinstance(info.value, MessageError) and isinstance(info.value, ValueError)
+    assert str(info.value)  # a clear text, not empty
+
+
+def test_unknown_type_tag_for_decode_any():
+    with pytest.raises(m.MessageRejected, match="unknown message type 'Nope'") as info:
+        m.decode_any(_payload(POSE, type="Nope"))
+    assert info.value.reason == "type_tag"
+
+
+@pytest.mark.parametrize("msg", SAMPLES[:1] + SAMPLES[9:11], ids=lambda s: type(s).__name__)
+def test_every_truncation_is_rejected(msg):
+    data = m.encode(msg)
+    for n in range(len(data)):
+        with pytest.raises(m.MessageRejected) as info:
+            m.decode(data[:n], type(msg))
+        assert info.value.reason in ("garbage", "not_a_map")
+
+
+def test_decode_counter_counts_reasons():
+    counter = m.DecodeCounter()
+    assert counter.decode(m.encode(POSE), m.Pose) == POSE
+    assert counter.decode(b"\xc1", m.Pose) is None
+    assert counter.decode(_payload(POSE, schema_version=9), m.Pose) is None
+    assert counter.decode(_payload(POSE, schema_version=9), m.Pose) is None
+    assert counter.decode_any(_payload(POSE, position_m=NAN6[:3])) is None
+    assert counter.decode_any(m.encode(STATS)) == STATS
+    assert counter.accepted == 2
+    assert counter.rejected == 4
+    assert (
+        counter.counts["garbage"] == 1
+        and counter.counts["version"] == 2
+        and counter.counts["non_finite"] == 1
+    )
+    assert "Pose.position_m" in counter.last_error
+    counter.reset()
+    assert counter.rejected == 0 and counter.accepted == 0
+
+
+def test_constructor_rejects_like_the_decoder():
+    with pytest.raises(m.MessageRejected) as info:
+        m.ServoCommand(1, 1, np.zeros(5))
+    assert info.value.reason == "shape"
+    with pytest.raises(m.MessageRejected) as info:
+        m.ServoCommand(1, 1, np.array([1, 0, 0, 0, 0, 0], dtype=bool))
+    assert info.value.reason == "field_type"
+    with pytest.raises(m.MessageRejected):
+        m.ServoCommand(np.int64(-1), 1, np.zeros(6))
+    assert m.ServoCommand(np.int64(3), 1, np.zeros(6, dtype=np.float32)).tick == 3
+    with pytest.raises(MessageError):
+        m.encode({"tick": 1})  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------------
+# property tests: nothing but MessageError ever escapes the decoder
+
+_msgpack_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=8)
+    | st.binary(max_size=8),
+    lambda children: (
+        st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=6), children, max_size=4)
+    ),
+    max_leaves=12,
+)
+
+_settings = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+_no_numpy_warnings = pytest.mark.filterwarnings("error::RuntimeWarning")
+
+
+def _decode_or_message_error(data: bytes, cls: type[m.Message] | None = None) -> None:
+    try:
+        msg = m.decode_any(data) if cls is None else m.decode(data, cls)
+    except MessageError:
+        return
+    # whatever decodes is a valid message: it re-encodes and decodes to itself
+    assert m.decode_any(m.encode(msg)) == msg
+
+
+@_no_numpy_warnings
+@_settings
+@given(st.binary(max_size=300))
+def test_random_bytes_raise_only_message_error(data):
+    _decode_or_message_error(data)
+    _decode_or_message_error(data, m.Pose)
+
+
+@_no_numpy_warnings
+@_settings
+@given(
+    st.sampled_from(SAMPLES),
+    st.lists(st.tuples(st.integers(min_value=0), st.integers(min_value=0, max_value=255)), max_size=4),
+    st.integers(min_value=0),
+)
+def test_byte_mutations_raise_only_message_error(msg, flips, cut):
+    data = bytearray(m.encode(msg))
+    for pos, value in flips:
+        data[pos % len(data)] = value
+    data = data[: len(data) - cut % 4]
+    _decode_or_message_error(bytes(data))
+    _decode_or_message_error(bytes(data), type(msg))
+
+
+@_no_numpy_warnings
+@_settings
+@given(st.sampled_from(SAMPLES), st.data())
+def test_field_mutations_raise_only_message_error(msg, data):
+    wire = msg.to_wire()
+    keys = sorted(wire) + ["extra"]
+    for _ in range(data.draw(st.integers(min_value=1, max_value=3))):
+        key = data.draw(st.sampled_from(keys))
+        if data.draw(st.booleans()) and key in wire:
+            del wire[key]
+        else:
+            wire[key] = data.draw(_msgpack_values)
+    payload = msgpack.packb(wire, use_bin_type=True)
+    _decode_or_message_error(payload)
+    _decode_or_message_error(payload, type(msg))
