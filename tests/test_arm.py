@@ -400,3 +400,35 @@ def test_step_outputs_are_read_only():
         assert arr.shape == (6,)
         with pytest.raises(ValueError):
             arr[0] = 1.0
+
+
+def test_backlash_is_a_play_of_the_configured_width():
+    """With play b, a servo excursion of du moves the cable by max(0, du - b/2): the arm with play and a
+    command pi + du ends where the ideal arm commanded pi + (du - b/2) ends; reversing inside the play
+    moves nothing."""
+    import math
+
+    quiet = dict(param_jitter=0.0, tracker_noise_position_m=0.0, tracker_noise_angle_rad=0.0, servo_noise_rad=0.0,
+                 initial_command_rad=math.pi)
+    play = Arm(ArmParams(backlash_rad=0.4, **quiet))
+    ideal = Arm(ArmParams(**quiet))
+    x0 = play.reset()
+    ideal.reset()
+    u = np.full(6, math.pi)
+
+    def settle(arm, command):
+        for _ in range(400):  # 8 s: the damped transients have died out to well below 1e-7 m
+            st = arm.step(command)
+        return st.true_pose
+
+    u_small = u.copy()
+    u_small[1] += 0.15  # inside the half play of 0.2: nothing moves
+    np.testing.assert_allclose(settle(play, u_small), x0, atol=1e-12)
+    u_big = u.copy()
+    u_big[1] += 0.5
+    u_equiv = u.copy()
+    u_equiv[1] += 0.3
+    np.testing.assert_allclose(settle(play, u_big), settle(ideal, u_equiv), atol=1e-7)
+    back = u.copy()
+    back[1] += 0.2  # 0.3 back from 0.5: still inside the play
+    np.testing.assert_allclose(settle(play, back), settle(ideal, u_equiv), atol=1e-7)

@@ -15,8 +15,8 @@ def test_history_is_newest_first_servo_major():
     fb.reset(np.array([0.0, 10.0]))
     for k in range(1, 5):
         f = fb.step(np.array([k, 10.0 + k]))
-    # after u = 1..4: servo 0 -> [4, 3, 2], servo 1 -> [14, 13, 12]
-    np.testing.assert_array_equal(f, [4, 3, 2, 14, 13, 12])
+    # after u = 1..4: servo 0 -> [4, 3, 2], servo 1 -> [14, 13, 12], each centred on its start command
+    np.testing.assert_array_equal(f, [4, 3, 2, 4, 3, 2])
     assert fb.dim == 6
 
 
@@ -42,10 +42,11 @@ def test_ldn_features_equal_an_ldn_per_servo_with_theta_the_delay():
 
 
 def test_reset_settles_ldn_under_the_initial_command():
-    fb = FeatureBuilder(FeatureParams(method="ldn3"), n_servos=2, delay_ticks=7, dt_s=0.02,
-                        command_center_rad=0.5)
+    fb = FeatureBuilder(FeatureParams(method="ldn3"), n_servos=2, delay_ticks=7, dt_s=0.02)
     f0 = fb.reset(np.array([0.5, 1.5]))
-    np.testing.assert_allclose(f0, [0, 0, 0, 1.0, 0, 0])
+    np.testing.assert_allclose(f0, [0, 0, 0, 0, 0, 0])  # centred on the start command
+    np.testing.assert_allclose(fb.step(np.array([1.5, 1.5]))[:3], LDN(LDNParams()).step(1.0), atol=1e-12)
+    fb.reset(np.array([0.5, 1.5]))
     # a settled LDN stays settled under the same input
     np.testing.assert_allclose(fb.step(np.array([0.5, 1.5])), f0, atol=1e-12)
 

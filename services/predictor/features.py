@@ -13,9 +13,9 @@ Variants (paper, Section III-C):
 - ``hist``: the last n applied commands per servo, newest first:
   [u_{k-1}, u_{k-2}, ..., u_{k-n}] for each servo, servo-major (``hist3``: n = 3, ``hist7``: n = 7).
 
-Both are linear in the commands, so centring the commands (``command_center_rad``) before the builder is
-the same as centring the features; :class:`FeatureBuilder` does it so a constant command at the centre
-gives zero features.
+Both are linear in the commands, so centring the commands before the builder is the same as centring
+the features; :class:`FeatureBuilder` centres them on the command the run started from (``reset``), so
+the arm at rest gives zero features.
 """
 
 from __future__ import annotations
@@ -75,13 +75,12 @@ class FeatureBuilder:
         n_servos: int,
         delay_ticks: int,
         dt_s: float,
-        command_center_rad: np.ndarray | float = 0.0,
     ) -> None:
         if n_servos < 1 or delay_ticks < 1 or not dt_s > 0:
             raise ConfigError("n_servos and delay_ticks must be >= 1 and dt_s > 0")
         self.params = params
         self.n_servos = n_servos
-        self.center_rad = np.broadcast_to(np.asarray(command_center_rad, float), (n_servos,)).copy()
+        self.center_rad = np.zeros(n_servos)
         self.size_per_servo = params.size_per_servo
         self.dim = n_servos * self.size_per_servo
         self._bank: LDNBank | None = None
@@ -91,8 +90,10 @@ class FeatureBuilder:
         self.reset(self.center_rad)
 
     def reset(self, u_init_rad: np.ndarray) -> np.ndarray:
-        """Start from the arm at rest under ``u_init_rad``; returns the features of tick 0."""
-        u0 = self._check(u_init_rad) - self.center_rad
+        """Start from the arm at rest under ``u_init_rad`` (also the centre of the commands from now on);
+        returns the features of tick 0 (zeros)."""
+        self.center_rad = self._check(u_init_rad).copy()
+        u0 = np.zeros(self.n_servos)
         if self._bank is not None:
             self._bank.reset()
             # The settled state of an LDN under a constant input u is [u, 0, ..., 0].

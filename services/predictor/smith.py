@@ -16,7 +16,7 @@ pairs up to tick k-1 (the pair of tick k is learned right after the correction i
 
 Normalisation (divide by a scale, per group, after centring): the pose is centred on ``x_ref`` (the
 first pose seen after ``reset``, i.e. the arm at rest) and divided by ``pose_scale``; the velocity by
-``velocity_scale``; the features (commands centred on ``command_center_rad``) by ``feature_scale``
+``velocity_scale``; the features (commands centred on the start command given to ``reset``) by ``feature_scale``
 (one value per LDN state index / per history age, or a single value); the targets by ``target_scale``.
 KRLST's back-to-prior forgetting pulls towards a zero-mean, unit-variance prior, so these scales should
 put every group and the target at order 1.
@@ -53,15 +53,12 @@ class NormalisationParams:
     velocity_scale: tuple[float, ...] = (0.05, 0.05, 0.05, 0.5, 0.5, 0.5)
     feature_scale: tuple[float, ...] = (0.3,)
     target_scale: tuple[float, ...] = (0.005, 0.005, 0.005, 0.05, 0.05, 0.05)
-    command_center_rad: float = 0.0
 
     def __post_init__(self) -> None:
         _positive_tuple("pose_scale", self.pose_scale, POSE_DIM)
         _positive_tuple("velocity_scale", self.velocity_scale, POSE_DIM)
         _positive_tuple("feature_scale", self.feature_scale)
         _positive_tuple("target_scale", self.target_scale, POSE_DIM)
-        if not np.isfinite(self.command_center_rad):
-            raise ConfigError("command_center_rad must be finite")
 
 
 @dataclass(frozen=True)
@@ -110,7 +107,6 @@ class LearnedSmithPredictor:
             n_servos=n_servos,
             delay_ticks=delay_ticks,
             dt_s=dt_s,
-            command_center_rad=norm.command_center_rad,
         )
         per = self.features.size_per_servo
         fs = np.asarray(norm.feature_scale, float)
@@ -132,7 +128,7 @@ class LearnedSmithPredictor:
 
     def reset(self, u_init_rad: np.ndarray | None = None) -> None:
         """Forget everything: the model, the buffers and the pose reference."""
-        u0 = np.full(self.n_servos, self.params.normalisation.command_center_rad) if u_init_rad is None else u_init_rad
+        u0 = np.zeros(self.n_servos) if u_init_rad is None else u_init_rad
         self.features.reset(u0)
         self.model.reset()
         self._x_ref: np.ndarray | None = None

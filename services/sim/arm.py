@@ -88,6 +88,8 @@ class ArmParams:
     servo_lower_rad: float = 0.0
     servo_upper_rad: float = 2.0 * math.pi  # one turn of the horn
     servo_noise_rad: float = 0.001  # Gaussian, redrawn each tick, on the winding angle (encoder/deadband)
+    # total play between servo horn and cable (sheath friction, slack); 0 = an ideal drive (calibrated)
+    backlash_rad: float = 0.0
     # where a run starts: every servo at this angle, the arm at the static equilibrium it gives. The
     # experiment protocol starts at mid range (pi), the centre of the workspace (mid height on the axis).
     initial_command_rad: float = 0.0
@@ -114,7 +116,7 @@ class ArmParams:
                 raise ConfigError(f"ArmParams.{name} must be a finite number > 0, got {value!r}")
         non_negative = (
             "sensor_offset_m", "sensor_mass_kg", "cable_damping_ns_per_m", "gravity_m_per_s2",
-            "servo_noise_rad", "tracker_noise_position_m", "tracker_noise_angle_rad",
+            "servo_noise_rad", "tracker_noise_position_m", "tracker_noise_angle_rad", "backlash_rad",
             "tracker_drift_m_per_sqrt_s",
         )
         for name in non_negative:
@@ -305,12 +307,15 @@ def _measure(true_pose, position_noise, angle_noise, out):
 
 
 @njit(cache=True)
-def _advance_tick(q, qd, servo, target, wind_noise, n_sub, h, alpha, max_step, lower, upper,
+def _advance_tick(q, qd, servo, wind_state, half_play, target, wind_noise, n_sub, h, alpha, max_step, lower, upper,
                   geo, masses, g_base, k_diag, Dmat, A, path0, free0, rp, kc, cc, c1s, c2s, T):
     """Integrate one tick in place: n_sub semi-implicit Euler substeps of length h.
 
     Servo (per substep): u += clip(alpha (target - u), -rate h, rate h), alpha = 1 - exp(-h / tau),
-    clipped to [lower, upper]; cable winding = u + wind_noise (noise held over the tick).
+    clipped to [lower, upper]. Backlash (play of total width 2 half_play between horn and cable, the
+    sheath friction and slack of a cable drive): the effective winding w follows u only once u has moved
+    half_play past it, w = clip(w, u - half_play, u + half_play). Cable winding = w + wind_noise (noise
+    held over the tick).
     Arm: q_dot += h q_ddot(q, q_dot, u); q += h q_dot.
     """
     work = _make_work()
@@ -329,9 +334,15 @@ def _advance_tick(q, qd, servo, target, wind_noise, n_sub, h, alpha, max_step, l
                 new = upper[i]
             elif new < lower[i]:
                 new = lower[i]
-            wind_rate[i] = (new - servo[i]) / h
             servo[i] = new
-            wind[i] = new + wind_noise[i]
+            w = wind_state[i]
+            if w < new - half_play:
+                w = new - half_play
+            elif w > new + half_play:
+                w = new + half_play
+            wind_rate[i] = (w - wind_state[i]) / h
+            wind_state[i] = w
+            wind[i] = w + wind_noise[i]
         _accelerations(q, qd, wind, wind_rate, geo, masses, g_base, k_diag, Dmat, A, path0, free0, rp, kc, cc,
                        c1s, c2s, work, qdd, T)
         for i in range(6):
@@ -348,7 +359,7 @@ def _all_finite(x):
 
 
 @njit(cache=True)
-def _tick(command, applied, fifo, fifo_index, q, qd, servo, z, drift, n_sub, scal, vec6, mats, masses, g_base,
+def _tick(command, applied, fifo, fifo_index, q, qd, servo, wind_state, z, drift, n_sub, scal, vec6, mats, masses, g_base,
           base_R, base_p, c1s, c2s, T, true_pose, pose):
     """One tick k (arguments packed to keep the call cheap); returns the next FIFO index, or -1 if
     the arm state became non-finite.
@@ -359,7 +370,8 @@ def _tick(command, applied, fifo, fifo_index, q, qd, servo, z, drift, n_sub, sca
     z (15,) standard normals: [0:6] servo noise, [6:9] drift increment, [9:12] position noise,
     [12:15] angle noise; drift += s_drift z[6:9]; pose = measured(true, drift + s_pos z[9:12], s_ang z[12:15]).
 
-    scal = (h, alpha, max_step, L0, d, sensor offset, inertia floor, s_servo, s_drift, s_pos, s_ang);
+    scal = (h, alpha, max_step, L0, d, sensor offset, inertia floor, s_servo, s_drift, s_pos, s_ang,
+    half backlash);
     vec6 rows = (k_diag, path0, free0, r_p, k_c, c_c, lower, upper); mats = (D, A).
     """
     lower = vec6[6]
@@ -370,7 +382,7 @@ def _tick(command, applied, fifo, fifo_index, q, qd, servo, z, drift, n_sub, sca
         fifo[fifo_index, i] = applied[i]
     target = fifo[(fifo_index + 1) % n_fifo].copy()
     wind_noise = scal[7] * z[0:6]
-    _advance_tick(q, qd, servo, target, wind_noise, n_sub, scal[0], scal[1], scal[2], lower, upper, scal[3:7],
+    _advance_tick(q, qd, servo, wind_state, scal[11], target, wind_noise, n_sub, scal[0], scal[1], scal[2], lower, upper, scal[3:7],
                   masses, g_base, vec6[0], mats[0], mats[1], vec6[1], vec6[2], vec6[3], vec6[4], vec6[5],
                   c1s, c2s, T)
     if not (_all_finite(q) and _all_finite(qd)):
@@ -505,7 +517,8 @@ class Arm:
                 f"({self.modal_frequencies_hz[-1]:.0f} Hz); use about {need}")
 
         # packed copies for the per-tick kernel (see ``_tick``)
-        self._scal = np.concatenate([[self._h, self._alpha, self._max_step], self._geo, self._sigma])
+        self._scal = np.concatenate([[self._h, self._alpha, self._max_step], self._geo, self._sigma,
+                                     [0.5 * p.backlash_rad]])
         self._vec6 = np.vstack([self._k_diag, self._path0, self._free0, self._rp, self._kc, self._cc,
                                 self.servo_lower_rad, self.servo_upper_rad])
         self._mats = np.stack([self._D, self._A])
@@ -515,6 +528,7 @@ class Arm:
         self._q = q_init.copy()
         self._qd = np.zeros(6)
         self._servo = u_init.copy()
+        self._wind = u_init.copy()  # backlash centred: the cable sits in the middle of the play
         self._tension = np.zeros(6)
         self._fifo = np.tile(u_init, (p.delay_ticks, 1))
         self._fifo_index = 0
@@ -553,7 +567,8 @@ class Arm:
         applied = np.empty(6)
         true_pose = np.empty(6)
         pose = np.empty(6)
-        index = _tick(u, applied, self._fifo, self._fifo_index, self._q, self._qd, self._servo, z, self._drift_m,
+        index = _tick(u, applied, self._fifo, self._fifo_index, self._q, self._qd, self._servo, self._wind, z,
+                      self._drift_m,
                       self.params.substeps, self._scal, self._vec6, self._mats, self._masses, self._g_base,
                       self._base_R, self._base_p, kin._C1_SERIES, kin._C2_SERIES, self._tension, true_pose, pose)
         if index < 0:
