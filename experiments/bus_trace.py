@@ -4,7 +4,9 @@ Used by ``softsmith up`` (from the recorder's MCAP file) and by the equivalence 
 trace takes ``tracker/pose`` of tick k (x_k), ``controller/state`` of tick k (r_k, x_p,k), ``servos/command``
 and ``servos/applied`` of tick k and ``predictor/correction`` of tick k. ``true_pose`` is not on the bus
 (the sim keeps it) and is filled with the measured pose. Rows stop at the last tick that has a pose, a
-command and a controller state; a tick missing in the middle is an error (the recording lost data).
+command and a controller state; a tick missing in the middle is an error (the recording lost data) -
+unless ``allow_gaps`` (real time), where a tick the controller did not answer holds the previous
+command and state and is counted in ``meta["unanswered_ticks"]``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from experiments.trace import Trace
 
 
 def trace_from_messages(
-    items: Iterable[tuple[str, bytes]], *, topics: Topics, meta: dict, delay_ticks: int, dt_s: float
+    items: Iterable[tuple[str, bytes]], *, topics: Topics, meta: dict, delay_ticks: int, dt_s: float,
+    allow_gaps: bool = False,
 ) -> Trace:
     poses: dict[int, np.ndarray] = {}
     commands: dict[int, np.ndarray] = {}
@@ -51,27 +54,34 @@ def trace_from_messages(
     complete = sorted(set(poses) & set(commands) & set(states))
     if not complete:
         raise RecordingError("no tick with a pose, a command and a controller state: missing topics?")
-    n = complete[-1] + 1
+    n = max(poses) + 1 if allow_gaps else complete[-1] + 1
     missing = [k for k in range(n) if k not in poses or k not in commands or k not in states]
-    if missing:
+    if missing and not allow_gaps:
         raise RecordingError(f"{len(missing)} ticks lack a pose, command or state (first: {missing[:5]})")
+    if any(k not in poses for k in range(n)):
+        raise RecordingError("the recording lost poses: the trace cannot be rebuilt")
     tr = Trace.allocate(n, meta)
+    state, command = states[complete[0]], commands[complete[0]]
     for k in range(n):
+        # real time: a tick the controller did not answer holds the previous command (as the servos do)
+        state = states.get(k, state)
+        command = commands.get(k, command)
         tr.t_s[k] = k * dt_s
         tr.pose[k] = poses[k]
         tr.true_pose[k] = poses[k]
-        tr.command_rad[k] = commands[k]
-        tr.applied_rad[k] = applied.get(k, commands[k])
-        tr.reference[k] = states[k].reference
-        tr.predicted_pose[k] = states[k].predicted_pose
+        tr.command_rad[k] = command
+        tr.applied_rad[k] = applied.get(k, command)
+        tr.reference[k] = state.reference
+        tr.predicted_pose[k] = state.predicted_pose
         c = corrections.get(k)
-        if c is not None and states[k].mode != "baseline":
+        if c is not None and state.mode != "baseline":
             tr.correction[k] = c.delta_pose
             tr.correction_var[k] = c.variance
     tr.fill_targets(delay_ticks)
     tr.meta["modes"] = {mode: sum(1 for s in states.values() if s.mode == mode) for mode in
                         ("fresh", "stale", "none", "baseline")}
     tr.meta["rejected_messages"] = counter.rejected
+    tr.meta["unanswered_ticks"] = len(missing)
     return tr
 
 

@@ -183,7 +183,7 @@ def up(args: argparse.Namespace) -> int:
             stack.start("viz", viz_args)
             services.append("viz")
         with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
-            _run_protocol(bus, stack, topics, services, run_id, n_ticks, out)
+            protocol_s = _run_protocol(bus, stack, topics, services, run_id, n_ticks, out)
             statuses = {name: _query_status(bus, topics, name) for name in services}
             _wait_recorder_settled(bus, topics)
             statuses["recorder"] = _query_status(bus, topics, "recorder")
@@ -205,7 +205,8 @@ def up(args: argparse.Namespace) -> int:
             "duration_s": config.protocol.duration_s, "dt_s": dt_s, "delay_ticks": config.arm.delay_ticks,
             "transient_end_s": config.protocol.transient_end_s, "clock": "lockstep" if args.lockstep else "real time"}
     items = ((key, payload) for key, _t, payload in read_mcap(run_dir / "run.mcap"))
-    trace = trace_from_messages(items, topics=topics, meta=meta, delay_ticks=config.arm.delay_ticks, dt_s=dt_s)
+    trace = trace_from_messages(items, topics=topics, meta=meta, delay_ticks=config.arm.delay_ticks, dt_s=dt_s,
+                                allow_gaps=not args.lockstep)
     trace.save(run_dir / "trace.npz")
     metrics = metrics_of(trace)
     sim_status = next((c.status for c in stack.children if c.name == "sim"), {})
@@ -215,7 +216,10 @@ def up(args: argparse.Namespace) -> int:
         "realtime": {
             "clock": meta["clock"],
             "ticks": len(trace),
+            "protocol_wall_s": round(protocol_s, 3),
+            "ticks_per_s": round(len(trace) / protocol_s, 1) if protocol_s > 0 else None,
             "late_commands": sim_status.get("late_commands"),
+            "unanswered_ticks": trace.meta["unanswered_ticks"],
             "correction_modes": trace.meta["modes"],
             "recorded_messages": next((c.status.get("messages") for c in stack.children if c.name == "recorder"), None),
         },
@@ -230,7 +234,8 @@ def up(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_protocol(bus, stack: Stack, topics: Topics, services: list[str], run_id: str, n_ticks: int, out) -> None:
+def _run_protocol(bus, stack: Stack, topics: Topics, services: list[str], run_id: str, n_ticks: int, out) -> float:
+    """Wait for the services, start the run, follow it to the sim's stop; returns the run's wall time (s)."""
     keys = [topics.alive(s) for s in services]
     deadline = time.monotonic() + ALIVE_TIMEOUT_S
     while not bus.wait_alive(keys, timeout_s=1.0):
@@ -246,6 +251,7 @@ def _run_protocol(bus, stack: Stack, topics: Topics, services: list[str], run_id
     last_start = 0.0
     started = False
     tick = -1
+    t_start = None
     try:
         while not done:
             stack.check_alive()
@@ -259,6 +265,7 @@ def _run_protocol(bus, stack: Stack, topics: Topics, services: list[str], run_id
             payload = states.wait(0.05)
             if payload is not None:
                 started = True
+                t_start = t_start or time.monotonic()
                 m = msg.decode(payload, msg.ControllerState)
                 if m.tick > tick:
                     bar.update(m.tick - tick)
@@ -269,6 +276,7 @@ def _run_protocol(bus, stack: Stack, topics: Topics, services: list[str], run_id
                     done = True
     finally:
         bar.close()
+    return time.monotonic() - (t_start or time.monotonic())
 
 
 def _query_status(bus, topics: Topics, name: str) -> dict[str, Any]:

@@ -40,6 +40,15 @@ STATS_EVERY = 25
 APPLIED_WAIT_S = 2.0  # lockstep: how long to wait for u_{k-1} before using the newest one
 
 
+def _warm_up(params, config: ExperimentConfig) -> None:
+    """Run a throwaway predictor for a few ticks so the compiled KRLST kernels are loaded before the
+    service declares itself alive (the first real tick must not pay for it)."""
+    scratch = LearnedSmithPredictor(params, n_servos=6, delay_ticks=config.arm.delay_ticks, dt_s=config.arm.dt_s)
+    rng = np.random.default_rng(0)
+    for k in range(3 * config.arm.delay_ticks):
+        scratch.step(k, rng.normal(size=6) * 1e-3, rng.normal(size=6) * 1e-3, rng.normal(size=6) * 1e-2)
+
+
 class PredictorService:
     name = "predictor"
 
@@ -53,6 +62,7 @@ class PredictorService:
         self.dt_s = config.arm.dt_s
         self.predictor = LearnedSmithPredictor(params, n_servos=6, delay_ticks=config.arm.delay_ticks, dt_s=self.dt_s)
         self.u_init = np.full(6, config.arm.initial_command_rad)
+        _warm_up(params, config)
         self.predictor.reset(self.u_init)
         self.observer = VelocityObserver(config.observer, self.dt_s)
         self._observer_ready = False
