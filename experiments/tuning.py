@@ -74,7 +74,8 @@ def prequential_xy_rms_mm(rec: Recording, params: PredictorParams, config: Exper
     target = rec.pose[d:] - rec.pose[:-d]
     err = (y[:-d] - target)[warmup_ticks:, :2]
     tgt = target[warmup_ticks:, :2]
-    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))) * 1e3), float(np.sqrt(np.mean(np.sum(tgt**2, axis=1))) * 1e3)
+    rms = float(np.sqrt(np.mean(np.sum(err**2, axis=1))) * 1e3)
+    return rms, float(np.sqrt(np.mean(np.sum(tgt**2, axis=1))) * 1e3)
 
 
 def with_method(params: PredictorParams, method: str) -> PredictorParams:

@@ -359,8 +359,8 @@ def _all_finite(x):
 
 
 @njit(cache=True)
-def _tick(command, applied, fifo, fifo_index, q, qd, servo, wind_state, z, drift, n_sub, scal, vec6, mats, masses, g_base,
-          base_R, base_p, c1s, c2s, T, true_pose, pose):
+def _tick(command, applied, fifo, fifo_index, q, qd, servo, wind_state, z, drift, n_sub, scal, vec6, mats, masses,
+          g_base, base_R, base_p, c1s, c2s, T, true_pose, pose):
     """One tick k (arguments packed to keep the call cheap); returns the next FIFO index, or -1 if
     the arm state became non-finite.
 
@@ -382,8 +382,8 @@ def _tick(command, applied, fifo, fifo_index, q, qd, servo, wind_state, z, drift
         fifo[fifo_index, i] = applied[i]
     target = fifo[(fifo_index + 1) % n_fifo].copy()
     wind_noise = scal[7] * z[0:6]
-    _advance_tick(q, qd, servo, wind_state, scal[11], target, wind_noise, n_sub, scal[0], scal[1], scal[2], lower, upper, scal[3:7],
-                  masses, g_base, vec6[0], mats[0], mats[1], vec6[1], vec6[2], vec6[3], vec6[4], vec6[5],
+    _advance_tick(q, qd, servo, wind_state, scal[11], target, wind_noise, n_sub, scal[0], scal[1], scal[2], lower,
+                  upper, scal[3:7], masses, g_base, vec6[0], mats[0], mats[1], vec6[1], vec6[2], vec6[3], vec6[4], vec6[5],
                   c1s, c2s, T)
     if not (_all_finite(q) and _all_finite(qd)):
         return -1
