@@ -82,7 +82,9 @@ def with_method(params: PredictorParams, method: str) -> PredictorParams:
     return replace(params, features=replace(params.features, method=method)) if method else params
 
 
-def perturbed(params: PredictorParams, rng: np.random.Generator, *, spread: float, tune_budget: bool) -> PredictorParams:
+def perturbed(
+    params: PredictorParams, rng: np.random.Generator, *, spread: float, tune_budget: bool
+) -> PredictorParams:
     """A random neighbour of ``params``: each knob multiplied by exp(U(-spread, spread))."""
 
     def f() -> float:

@@ -383,8 +383,8 @@ def _tick(command, applied, fifo, fifo_index, q, qd, servo, wind_state, z, drift
     target = fifo[(fifo_index + 1) % n_fifo].copy()
     wind_noise = scal[7] * z[0:6]
     _advance_tick(q, qd, servo, wind_state, scal[11], target, wind_noise, n_sub, scal[0], scal[1], scal[2], lower,
-                  upper, scal[3:7], masses, g_base, vec6[0], mats[0], mats[1], vec6[1], vec6[2], vec6[3], vec6[4], vec6[5],
-                  c1s, c2s, T)
+                  upper, scal[3:7], masses, g_base, vec6[0], mats[0], mats[1], vec6[1], vec6[2], vec6[3], vec6[4],
+                  vec6[5], c1s, c2s, T)
     if not (_all_finite(q) and _all_finite(qd)):
         return -1
     for i in range(3):
