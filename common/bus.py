@@ -24,9 +24,12 @@ Semantics (both implementations):
 - No user code runs on a Zenoh thread: data and queries are received on channels and taken from
   the caller's thread. Zenoh's channel ``recv()`` has no timeout, so ``Latest.wait``/``Queue.wait``
   sleep on a ``threading.Event`` that a second, callback subscriber on the same key sets (its
-  callback only sets the event), so an idle waiter costs nothing; ``wait_alive`` and
-  ``wait_matched`` poll with a backoff from 50 us to :data:`POLL_MAX_S`. (Pure polling measured 1.5-2x
-  the raw-zenoh round trip in ``bench/bench_bus.py``, the event ~0.9-1.3x.)
+  callback only sets the event; an idle waiter wakes only every 50 ms); ``wait_alive`` and
+  ``wait_matched`` poll with a backoff from 50 us to :data:`POLL_MAX_S`. Measured with
+  ``bench/bench_bus.py`` (raw and wrapper interleaved): the round trip is 1.6-1.8x raw zenoh's
+  blocking ``recv()`` at p50, about +150 us, mostly the Python-side wake-up; polling was 2.5-4.9x.
+- Always ``drain`` a queue: a full ``FifoChannel`` blocks the session's receive thread, which
+  stalls every subscription of that session (reproduced), not just the full one.
 - ``wait_matched`` says a matching subscriber is declared; samples put in the first moments after
   a fresh declaration were still seen lost while Zenoh's routes settle (tests warm up with a probe).
 - Liveliness (Zenoh): the first ``alive``/``wait_alive`` on a key declares a liveliness subscriber

@@ -20,8 +20,7 @@ from common.errors import SoftsmithError
 # if it exists under the name ``add_<function>_arguments``.
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "experiment": ("experiments.commands", "experiment", "run one in-process closed-loop experiment"),
-    "demo": ("experiments.commands", "demo", "the `make run` job: each method at one gain, compared"),
-    "identify": ("experiments.commands", "identify", "identify the SINDYc model of the arm (pysindy)"),
+    "demo": ("experiments.commands", "demo", "every method at one gain, in process, compared in one figure"),
     "viz": ("services.viz.service", "viz", "Rerun viewer: the bus to an .rrd file and/or a web viewer on 127.0.0.1"),
     "sim": ("services.sim.service", "sim", "the simulated arm on the bus (lockstep or real time)"),
     "predictor": ("services.predictor.service", "predictor", "the learned Smith predictor on the bus"),

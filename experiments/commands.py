@@ -1,4 +1,4 @@
-"""CLI handlers for the in-process jobs: ``experiment``, ``demo`` (``make run``) and ``identify``."""
+"""CLI handlers for the in-process jobs: ``experiment`` (one run) and ``demo`` (every method at one gain)."""
 
 from __future__ import annotations
 
@@ -109,7 +109,7 @@ def demo(args: argparse.Namespace) -> int:
     for r in rows[1:]:
         s = r["tracking_rms_mm"]["stable"]
         if base and s is not None:
-            print(f"{r['method']}: stable-phase tracking error {100 * (1 - s / base):+.0f} % vs the baseline "
-                  f"({s:.2f} mm vs {base:.2f} mm)")
+            print(f"{r['method']}: stable-phase tracking error {s:.2f} mm vs the baseline's {base:.2f} mm "
+                  f"({100 * (1 - s / base):+.0f} % reduction)")
     print(f"figure: {fig}")
     return 0

@@ -137,6 +137,8 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also serve the Rerun web viewer on 127.0.0.1 (the URL is in logs/viz.log)")
     parser.add_argument("--out", default="runs", help="parent folder of the run folder (default runs/)")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--compare-baseline", action="store_true",
+                        help="also run the baseline of the same config and seed in process and print both")
     add_config_arguments(parser)
 
 
@@ -225,8 +227,21 @@ def up(args: argparse.Namespace) -> int:
         },
         "run_dir": str(run_dir),
     }
+    rows = [summary]
+    if args.compare_baseline and args.method != "baseline":
+        from experiments.closed_loop import run_experiment
+
+        base = run_experiment(config, method="baseline", gain=args.gain, seed=args.seed).summary()
+        summary["baseline_in_process"] = base
+        rows.insert(0, base)
     (run_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
-    print_table([summary], file=out)
+    print_table(rows, file=out)
+    if len(rows) == 2:
+        for phase in ("transient", "stable"):
+            b, m = rows[0]["tracking_rms_mm"][phase], rows[1]["tracking_rms_mm"][phase]
+            if b and m is not None:
+                print(f"{phase:>9}: {args.method} (distributed) {m:.2f} mm vs baseline (in process) {b:.2f} mm: "
+                      f"{100 * (1 - m / b):+.0f} % error reduction", file=out)
     print(f"run folder: {run_dir}  ({meta['clock']}, {len(trace)} ticks, late commands: "
           f"{summary['realtime']['late_commands']}, corrections: {trace.meta['modes']})", file=out)
     if args.json:
