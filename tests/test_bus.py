@@ -156,8 +156,10 @@ def test_latest_returns_the_newest(new_bus):
     for i in range(100):
         pub.put(str(i).encode())
     got: list[bytes] = []
-    eventually(lambda: got.extend(p for _, p in everything.drain()) or len(got) == 100)
-    assert got == [str(i).encode() for i in range(100)]
+    eventually(lambda: got.extend(p for _, p in everything.drain()) or (bool(got) and got[-1] == b"99"))
+    # in order; a burst may lose samples on a loaded machine (streams use CongestionControl.DROP)
+    values = [int(v) for v in got]
+    assert values == sorted(set(values)) and values[-1] == 99
     seen: list[int] = []
     eventually(lambda: (v := latest.take()) is not None and seen.append(int(v)) is None and seen[-1] == 99)
     assert seen[-1] == 99 and seen == sorted(seen) and len(seen) <= 2  # a ring of one, not a queue
