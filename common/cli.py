@@ -22,13 +22,22 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "experiment": ("experiments.commands", "experiment", "run one in-process closed-loop experiment"),
     "demo": ("experiments.commands", "demo", "every method at one gain, in process, compared in one figure"),
     "viz": ("services.viz.service", "viz", "Rerun viewer: the bus to an .rrd file and/or a web viewer on 127.0.0.1"),
-    "sim": ("services.sim.service", "sim", "the simulated arm on the bus (lockstep or real time)"),
+    "sim": ("services.sim.device_service", "sim",
+            "the simulated arm: on the bus (lockstep or real time), or behind virtual devices (--devices pty)"),
+    "tracker": ("services.tracker.service", "tracker", "the NDI Aurora tracker: tracker/pose with frame numbers"),
+    "servos": ("services.servos.service", "servos",
+               "the Dynamixel servo bus: safety clamp, watchdog, servos/applied and servos/state"),
+    "alive": ("experiments.launcher", "alive",
+              "exit 0 if the router answers and the named services are alive (for healthchecks)"),
     "predictor": ("services.predictor.service", "predictor", "the learned Smith predictor on the bus"),
     "controller": ("services.controller.service", "controller", "the STSMC controller on the bus"),
     "recorder": ("services.recorder.service", "recorder", "record the robot's namespace to MCAP"),
     "replay": ("services.recorder.service", "replay", "publish an MCAP recording on the bus again"),
     "up": ("experiments.launcher", "up", "bring up router + services, run the protocol, collect the results"),
     "study": ("experiments.study", "study", "run or resume the study: statistics, REPORT.md, figures, results.csv"),
+    "identify": ("experiments.identify_cli", "identify",
+                 "identify the SINDYc model (pysindy) by exciting the simulated arm or from a recording"),
+    "tune": ("experiments.tune_cli", "tune", "tune the learned predictor offline on a recording (paper Sec. IV)"),
 }
 
 

@@ -131,20 +131,24 @@ def tune(
     seed: int = 0,
     tune_budget: bool = False,
     progress: Callable[[int, float], None] | None = None,
+    warmup_ticks: int = 250,
 ) -> TuneResult:
-    """Random search from ``config.predictor``: first wide (spread 1.5), then around the best (0.5)."""
+    """Random search from ``config.predictor``: first wide (spread 1.5), then around the best (0.5).
+
+    Every candidate is scored by :func:`prequential_xy_rms_mm` over the ticks after ``warmup_ticks``.
+    """
     if trials < 1:
         raise ConfigError(f"trials must be >= 1, got {trials}")
     rng = np.random.default_rng(seed)
     start = with_method(config.predictor, method)
-    start_mm, no_pred_mm = prequential_xy_rms_mm(rec, start, config)
+    start_mm, no_pred_mm = prequential_xy_rms_mm(rec, start, config, warmup_ticks=warmup_ticks)
     best, best_mm = start, start_mm
     history: list[tuple[PredictorParams, float]] = [(start, start_mm)]
     for i in range(trials):
         spread = 1.5 if i < trials // 2 else 0.5
         cand = perturbed(best, rng, spread=spread, tune_budget=tune_budget)
         try:
-            mm, _ = prequential_xy_rms_mm(rec, cand, config)
+            mm, _ = prequential_xy_rms_mm(rec, cand, config, warmup_ticks=warmup_ticks)
         except ConfigError:
             continue
         history.append((cand, mm))
