@@ -34,12 +34,12 @@ STATE_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 
 @dataclass(frozen=True)
 class IdentificationParams:
-    duration_s: float = 240.0
+    duration_s: float = 300.0
     amplitude_rad: float = 1.2
     f_min_hz: float = 0.02
-    f_max_hz: float = 0.8
+    f_max_hz: float = 0.3
     threshold: float = 0.02
-    smoothing_window: int = 31
+    smoothing_window: int = 61
     alpha: float = 1e-3
     seed: int = 1000
     holdout_fraction: float = 0.2
