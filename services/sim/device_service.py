@@ -1,0 +1,305 @@
+"""``softsmith sim --devices pty``: the simulated arm behind a virtual NDI Aurora and Dynamixel bus.
+
+The third way to run (DESIGN.md): the arm talks to the rest of the system only through two
+pseudo-terminals - a :class:`~services.sim.devices.VirtualAurora` reporting its measured pose and a
+:class:`~services.sim.devices.VirtualDynamixelBus` receiving its servo goals - so ``softsmith tracker``
+and ``softsmith servos`` run their real drivers on them. On the bus the sim only publishes ``sim/shape``
+(the backbone, for the viewer) and its ``RunControl("stop")``; poses and applied goals come from the
+device services.
+
+Real time only, 50 Hz (``arm.dt_s``). Nothing moves until a ``RunControl("start")``; then at each
+``t_{k+1}`` the arm steps with the newest goals the virtual bus received (its ``on_goals`` callback),
+``x_{k+1} = Arm.step(g)``; the virtual Aurora reports ``x_{k+1}`` with frame number ``k + 1`` from then on
+(``x_0`` with frame 0 before the first step), and the virtual servos' Present Position is set to the
+arm's servo angles. A tick at which no goal write arrived since the previous tick is counted in
+``late_commands`` (the command of that tick was late or missing; the servos hold, as real ones do).
+After ``n_ticks`` the sim publishes ``RunControl("stop")`` and freezes.
+
+Calibration: the emulated servos use the ``[servos.bus]`` table (ids, baud, ``calibration``) and the
+virtual Aurora the ``[tracker.aurora]`` table (``tool_handle``, ``tracker_to_robot``) of the same TOML
+files the device services read - ``config/emulated.toml`` - so emulator and drivers agree by
+construction. The device paths are logged, printed and (``--devices-file``) written as JSON
+``{"aurora": PATH, "dynamixel": PATH}``; with ``--link-dir`` they are stable symlinks there.
+
+``softsmith sim --devices bus`` (the default) is the sim on the bus of :mod:`services.sim.service`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import config as cfg
+from common import messages as msg
+from common.bus import Bus
+from common.errors import ConfigError
+from common.service import SERVICE_SECTIONS, bus_config_from_args, install_stop_signals, serve
+from common.topics import Topics
+from experiments.config import ExperimentConfig, default_config_path
+from services.servos.dynamixel import DynamixelParams
+from services.sim.arm import Arm
+from services.sim.devices import VirtualAurora, VirtualDynamixelBus
+from services.tracker.aurora import AuroraParams
+
+log = logging.getLogger("softsmith.sim")
+
+DEVICE_MODES = ("bus", "pty")
+#: Aurora port handle the virtual tool sits on when the config takes the first handle (tool_handle = 0)
+DEFAULT_HANDLE = 0x0A
+
+
+def load_device_sim_config(
+    paths: Iterable[str | Path] = (), overrides: Iterable[str] = ()
+) -> tuple[ExperimentConfig, DynamixelParams, AuroraParams]:
+    """The experiment config (every table but the device ones) and the emulated devices' parameters:
+    ``[servos.bus]`` and ``[tracker.aurora]`` of ``config/default.toml`` <- each file <- each override."""
+    files = [default_config_path()] if default_config_path().exists() else []
+    data: dict[str, Any] = {}
+    for path in [*files, *paths]:
+        data = cfg.merge(data, cfg.read_toml(path))
+    data = cfg.apply_overrides(data, overrides)
+    # the other services' tables ([sim_service] included: in pty mode the servos service keeps the
+    # watchdog) are set aside, as common.service.load_with_service_sections does
+    experiment = cfg.build(ExperimentConfig, {k: v for k, v in data.items() if k not in SERVICE_SECTIONS})
+    servos = _table(_table(data, "servos"), "bus", "servos.")
+    tracker = _table(_table(data, "tracker"), "aurora", "tracker.")
+    return (experiment, cfg.build(DynamixelParams, servos, prefix="servos.bus"),
+            cfg.build(AuroraParams, tracker, prefix="tracker.aurora"))
+
+
+def _table(data: Mapping[str, Any], name: str, prefix: str = "") -> Mapping[str, Any]:
+    value = data.get(name, {})
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{prefix}{name}: expected a table, got {value!r}")
+    return value
+
+
+class DeviceSimService:
+    """The arm behind virtual devices; see the module docstring for the clock and the device mapping."""
+
+    name = "sim"
+
+    def __init__(
+        self,
+        bus: Bus,
+        config: ExperimentConfig,
+        servos: DynamixelParams,
+        aurora: AuroraParams,
+        *,
+        seed: int,
+        n_ticks: int,
+        topics: Topics,
+        link_dir: str | Path | None = None,
+        shape_every: int = 5,
+    ) -> None:
+        if not n_ticks >= 1:
+            raise ConfigError(f"the run needs at least one tick, got n_ticks={n_ticks}")
+        self.config = config
+        self.n_ticks = n_ticks
+        self.shape_every = shape_every
+        self.dt_s = config.arm.dt_s
+        self.arm = Arm(config.arm, seed=seed)
+        self._lock = threading.Lock()  # the device threads read the pose and write the goals
+        self.decode = msg.DecodeCounter()
+        self._shape_pub = bus.publisher(topics.arm_shape)
+        self._run_pub = bus.publisher(topics.run_control)
+        self._control = bus.queue(topics.run_control, 64)
+        links = Path(link_dir) if link_dir is not None else None
+        if links is not None:
+            links.mkdir(parents=True, exist_ok=True)
+        self.aurora = VirtualAurora(
+            self._pose_for_aurora, handle=aurora.tool_handle or DEFAULT_HANDLE,
+            tracker_to_robot=aurora.tracker_to_robot,
+            link_path=str(links / "aurora") if links is not None else None,
+        )
+        self.servo_bus = VirtualDynamixelBus(
+            servos.ids, on_goals=self._on_goals, baud=servos.baud, calibration=servos.calibrations(),
+            follow_goals=False, link_path=str(links / "dynamixel") if links is not None else None,
+        )
+        self.reset()
+        self.aurora.open()
+        try:
+            self.servo_bus.open()
+        except OSError:
+            self.aurora.close()
+            raise
+        log.info("sim: virtual NDI Aurora on %s, virtual Dynamixel bus on %s (%d servos, %d baud)",
+                 self.aurora.port, self.servo_bus.port, len(servos.ids), servos.baud)
+
+    def reset(self) -> None:
+        """Arm at x_0 (every servo at ``initial_command_rad``), frame 0, goals = the initial command."""
+        with self._lock:
+            self.x = self.arm.reset()
+            self.k = 0
+            self._goals = self.arm.initial_command_rad.copy()
+            self._goal_writes = 0
+        self._goal_writes_seen = 0
+        self.started = False
+        self.done = False
+        self.finished = False  # serves one run, then idles until stopped (like the sim on the bus)
+        self.run_id = ""
+        self.late_commands = 0
+        self._next_tick_s = 0.0
+        self._set_present()
+        ticks = self.servo_bus.tick_map.to_ticks(self._servo_clipped())
+        for dxl_id, t in zip(self.servo_bus.ids, ticks, strict=True):
+            self.servo_bus.set_register(dxl_id, "goal_position", int(t))
+
+    @property
+    def paths(self) -> dict[str, str]:
+        """The device paths a driver opens: ``{"aurora": ..., "dynamixel": ...}``."""
+        return {"aurora": self.aurora.port, "dynamixel": self.servo_bus.port}
+
+    # -- device callbacks (device threads)
+    def _pose_for_aurora(self) -> tuple[np.ndarray, int]:
+        with self._lock:
+            return self.x.copy(), self.k
+
+    def _on_goals(self, goal_rad: np.ndarray) -> None:
+        with self._lock:
+            self._goals = np.array(goal_rad, dtype=np.float64)
+            self._goal_writes += 1
+
+    # -- loop
+    def poll(self, now_s: float) -> bool:
+        if not self.started:
+            return self._wait_start(now_s)
+        if self.done:
+            self._control.drain()
+            return False
+        if now_s < self._next_tick_s:
+            return False
+        self._advance()
+        self._next_tick_s += self.dt_s
+        return True
+
+    def _wait_start(self, now_s: float) -> bool:
+        for _key, payload in self._control.drain():
+            m = self.decode.decode(payload, msg.RunControl)
+            if m is not None and m.command == "start":
+                self.started = True
+                self.run_id = m.run_id
+                self._next_tick_s = now_s + self.dt_s
+                with self._lock:  # the servos' bring-up wrote goals too: count only the run's writes
+                    self._goal_writes_seen = self._goal_writes
+                log.info("sim: run %s starts (real time behind virtual devices, %d ticks)", m.run_id,
+                         self.n_ticks)
+                return True
+        return False
+
+    def _advance(self) -> None:
+        """x_{k+1} = Arm.step(newest goals); then the devices report x_{k+1}, frame k+1."""
+        with self._lock:
+            goals = self._goals.copy()
+            writes = self._goal_writes
+        if writes == self._goal_writes_seen:
+            self.late_commands += 1
+        self._goal_writes_seen = writes
+        st = self.arm.step(goals)
+        with self._lock:
+            self.x = st.pose
+            self.k += 1
+        self._set_present()
+        stamp = time.time_ns()
+        if self.k % self.shape_every == 0:
+            self._shape_pub.put(msg.encode(msg.ArmShape(self.k, stamp, self.arm.backbone_m())))
+        if self.k >= self.n_ticks:
+            self.done = True
+            self._run_pub.put(msg.encode(msg.RunControl(self.k - 1, stamp, "stop", self.run_id)))
+            log.info("sim: run %s done after %d ticks (%d late)", self.run_id, self.k, self.late_commands)
+
+    def _servo_clipped(self) -> np.ndarray:
+        # the arm's servos span [0, 2 pi]; the top of one turn is one tick beyond a position-mode servo
+        tm = self.servo_bus.tick_map
+        return np.clip(self.arm.servo_rad, tm.lower_rad, tm.upper_rad)
+
+    def _set_present(self) -> None:
+        self.servo_bus.set_present_rad(self._servo_clipped())
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "service": self.name,
+            "devices": "pty",
+            "paths": self.paths,
+            "tick": self.k,
+            "started": self.started,
+            "done": self.done,
+            "lockstep": False,
+            "n_ticks": self.n_ticks,
+            "late_commands": self.late_commands,
+            "goal_writes": self._goal_writes,
+            "aurora": dict(self.aurora.counters),
+            "dynamixel": dict(self.servo_bus.counters),
+            "rejected_messages": self.decode.rejected,
+        }
+
+    def close(self) -> None:
+        """Unplug both devices (their drivers' ports fail from then on)."""
+        self.aurora.close()
+        self.servo_bus.close()
+
+
+def write_devices_file(path: str | Path, paths: Mapping[str, str]) -> None:
+    """Write ``paths`` as JSON atomically (a reader never sees half a file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(dict(paths)))
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------------
+# CLI: ``softsmith sim [--devices bus|pty]``
+
+
+def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
+    from services.sim import service as bus_sim
+
+    bus_sim.add_sim_arguments(parser)
+    parser.add_argument("--devices", choices=DEVICE_MODES, default="bus",
+                        help="bus: the arm publishes on the bus; pty: the arm behind a virtual Aurora and "
+                        "Dynamixel bus on pseudo-terminals (real time)")
+    parser.add_argument("--devices-file", default=None, metavar="FILE.json",
+                        help="pty: write the device paths there as JSON")
+    parser.add_argument("--link-dir", default=None, metavar="DIR",
+                        help="pty: stable symlinks DIR/aurora and DIR/dynamixel to the devices")
+
+
+def sim(args: argparse.Namespace) -> int:
+    if args.devices == "bus":
+        if args.devices_file or args.link_dir:
+            raise ConfigError("--devices-file and --link-dir need --devices pty")
+        from services.sim import service as bus_sim
+
+        return bus_sim.sim(args)
+    if args.lockstep:
+        raise ConfigError("--devices pty runs in real time only: the virtual devices have no lockstep clock")
+    config, servos, aurora = load_device_sim_config(args.config, args.overrides)
+    duration_s = args.duration if args.duration is not None else config.protocol.duration_s
+    n_ticks = int(round(duration_s / config.arm.dt_s))
+    topics = Topics(args.robot)
+    stop = threading.Event()
+    install_stop_signals(stop)
+
+    def make(bus: Bus) -> DeviceSimService:
+        service = DeviceSimService(bus, config, servos, aurora, seed=args.seed, n_ticks=n_ticks,
+                                   topics=topics, link_dir=args.link_dir)
+        print(json.dumps({"devices": service.paths}), flush=True)
+        if args.devices_file:
+            write_devices_file(args.devices_file, service.paths)
+        return service
+
+    serve(make, bus_config=bus_config_from_args(args), robot=args.robot, stop=stop)
+    return 0
+
+
+__all__ = ["DeviceSimService", "load_device_sim_config", "write_devices_file", "add_sim_arguments", "sim"]

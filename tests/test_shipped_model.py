@@ -1,0 +1,26 @@
+"""The shipped SINDYc model is what the documented ``softsmith identify`` command produces (docs/calibration.md)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.config import CONFIG_DIR
+
+REGENERATE = ["identify", "--set", "arm.backlash_rad=0", "--set", "arm.damping_ratio=0.1",
+              "--set", "arm.servo_lower_rad=0", "--set", "arm.servo_upper_rad=6.283185307179586"]
+
+
+@pytest.mark.slow
+def test_shipped_model_is_regenerated_by_the_documented_command(tmp_path: Path):
+    out = tmp_path / "model.json"
+    subprocess.run([sys.executable, "-m", "common.cli", *REGENERATE, "--out", str(out)], check=True,
+                   capture_output=True, timeout=600)
+    got = np.array(json.loads(out.read_text())["coefficients"])
+    shipped = np.array(json.loads((CONFIG_DIR / "sindyc_model.json").read_text())["coefficients"])
+    np.testing.assert_allclose(got, shipped, rtol=0, atol=1e-9 * np.abs(shipped).max())
