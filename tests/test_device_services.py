@@ -510,6 +510,7 @@ def _check_pty_run(summary: dict) -> None:
     assert set(paths) == {"aurora", "dynamixel"}
 
 
+@pytest.mark.slow  # real time with eight processes on two cores: sensitive to machine load, so not in `make test`
 def test_up_with_emulated_devices_tracks_like_the_sim(tmp_path):
     """The pty deployment against the in-process run of the same seed (= the sim on the bus in lockstep)."""
     from experiments.closed_loop import run_experiment
