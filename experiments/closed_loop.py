@@ -21,7 +21,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from common.messages import Pose
+from common.messages import _QUAT_RENORMALISE_ABOVE as QUAT_RENORMALISE_ABOVE
+from common.rotations import quat_to_rotvec, rotvec_to_quat
 from experiments.config import GAIN_CHOICES, METHOD_CHOICES, ExperimentConfig, check_choice
 from experiments.metrics import RunMetrics, run_metrics
 from experiments.trace import Trace
@@ -34,8 +35,18 @@ from services.sim.arm import Arm
 
 
 def as_transmitted(x: np.ndarray) -> np.ndarray:
-    """x after a round trip through the Pose message (its orientation travels as a quaternion)."""
-    return Pose.from_vector(0, 0, x).to_vector()
+    """x after a round trip through the Pose message (its orientation travels as a quaternion).
+
+    The same arithmetic as ``Pose.from_vector(k, t, x).to_vector()`` after encode/decode - rotation vector
+    to quaternion, renormalised only when its norm is off by more than the message's threshold (msgpack
+    carries float64 exactly) - without building the message (this runs every tick of every study run).
+    ``tests/test_up_integration.py`` holds it to the bus bit for bit.
+    """
+    q = rotvec_to_quat(x[3:])
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > QUAT_RENORMALISE_ABOVE:
+        q = q / norm
+    return np.concatenate([x[:3], quat_to_rotvec(q)])
 
 
 @dataclass(frozen=True)

@@ -150,12 +150,16 @@ class InputEstimator:
         except np.linalg.LinAlgError as exc:
             raise NumericalError(f"J J^T + mu^2 I is singular (damping_mu={self.params.damping_mu}): {exc}") from exc
 
-    def _null_projector(self, jac: np.ndarray) -> np.ndarray:
-        """I - M J with the weighted J: the servo directions that change no weighted rate (to first order)."""
+    def _null_component(self, jac: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """(I - M J) w with the weighted J: the part of w along the servo directions that change no weighted
+        rate (to first order); one solve with a vector, not the projector matrix."""
         wj = self.weights[:, None] * jac
-        m = wj.T @ np.linalg.solve(wj @ wj.T + max(self.params.damping_mu, 1e-6) ** 2 * np.eye(wj.shape[0]),
-                                   np.eye(wj.shape[0]))
-        return self._eye_u - m @ wj
+        mu2 = max(self.params.damping_mu, 1e-6) ** 2
+        return w - wj.T @ np.linalg.solve(wj @ wj.T + mu2 * np.eye(wj.shape[0]), wj @ w)
+
+    def _null_projector(self, jac: np.ndarray) -> np.ndarray:
+        """I - M J (for analysis and tests; ``step`` uses :meth:`_null_component`)."""
+        return np.column_stack([self._null_component(jac, e) for e in self._eye_u])
 
     def step(self, x: ArrayLike, u: ArrayLike, v: ArrayLike, dt_s: float) -> np.ndarray:
         """Read (x, u_k, v), return u_{k+1} = clip(u_k + dt Gamma M (v - h(x, u_k)), lower, upper).
@@ -171,7 +175,7 @@ class InputEstimator:
         h, jac = self.model.h_and_jacobian_u(x, u)
         u_dot = self.gamma * self._direction(jac, v - h)
         if self.params.centring_gain_per_s > 0:
-            u_dot = u_dot - self.params.centring_gain_per_s * self._null_projector(jac) @ (u - self.centre_rad)
+            u_dot = u_dot - self.params.centring_gain_per_s * self._null_component(jac, u - self.centre_rad)
         u_next = u + dt_s * u_dot
         if not np.isfinite(u_next).all():
             raise NumericalError(f"input estimator produced a non-finite command from x={x}, u={u}, v={v}")
