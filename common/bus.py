@@ -48,7 +48,9 @@ thread instead); delivery is immediate, so declarations never race with publicat
 :class:`BusConfig` holds the Zenoh endpoints; :func:`open_bus` applies the environment overrides
 ``SOFTSMITH_ZENOH_MODE``, ``SOFTSMITH_ZENOH_CONNECT``, ``SOFTSMITH_ZENOH_LISTEN`` (comma-separated)
 and opens a :class:`ZenohBus`. Multicast scouting is off unless asked for; every endpoint must be an
-explicit ``tcp/HOST:PORT``.
+explicit ``tcp/HOST:PORT`` or ``tls/HOST:PORT``. A TLS deployment also names a Zenoh JSON5 file
+(``BusConfig.zenoh_config_file``, env ``SOFTSMITH_ZENOH_CONFIG_FILE``) holding the certificate paths
+(and, for the router, the access control); :mod:`common.security` writes those files.
 
 Always close a bus (``with open_bus(cfg) as bus:``): a Zenoh session left open can hang the process at
 exit. Never fork after opening one (use subprocesses with spawn).
@@ -82,6 +84,7 @@ log = logging.getLogger("softsmith.bus")
 ENV_MODE = "SOFTSMITH_ZENOH_MODE"
 ENV_CONNECT = "SOFTSMITH_ZENOH_CONNECT"
 ENV_LISTEN = "SOFTSMITH_ZENOH_LISTEN"
+ENV_CONFIG_FILE = "SOFTSMITH_ZENOH_CONFIG_FILE"
 MODES = ("client", "peer", "router")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -109,21 +112,28 @@ Handler = Callable[[bytes | None], bytes]
 # ---------------------------------------------------------------------------------------------------
 # configuration
 
-_ENDPOINT_RE = re.compile(r"tcp/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*):(?P<port>[0-9]{1,5})")
+_ENDPOINT_RE = re.compile(
+    r"(?P<proto>tcp|tls)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9][A-Za-z0-9.-]*):(?P<port>[0-9]{1,5})"
+)
 
 
 def check_endpoint(endpoint: object, *, listen: bool) -> str:
-    """Return ``endpoint`` if it is an explicit ``tcp/HOST:PORT`` (port 1-65535), else ConfigError.
+    """Return ``endpoint`` if it is an explicit ``tcp/HOST:PORT`` or ``tls/HOST:PORT`` (port 1-65535),
+    else ConfigError.
 
     Rejected: other protocols, a missing or zero port (a random port is not explicit), Zenoh endpoint
     metadata (``?``/``#``), multicast addresses, and the unspecified address (``0.0.0.0``, ``[::]``)
-    as a connect target.
+    as a connect target. (A TLS client checks the router's certificate against the HOST it connects
+    to, so a ``tls/`` HOST must be a name or address the router's certificate carries.)
     """
     if not isinstance(endpoint, str):
         raise ConfigError(f"endpoint {endpoint!r} must be a string like {DEFAULT_ENDPOINT!r}")
     m = _ENDPOINT_RE.fullmatch(endpoint)
     if m is None:
-        raise ConfigError(f"endpoint {endpoint!r} is not an explicit tcp/HOST:PORT like {DEFAULT_ENDPOINT!r}")
+        raise ConfigError(
+            f"endpoint {endpoint!r} is not an explicit tcp/HOST:PORT or tls/HOST:PORT "
+            f"like {DEFAULT_ENDPOINT!r}"
+        )
     port = int(m["port"])
     if not 1 <= port <= 65535:
         raise ConfigError(f"endpoint {endpoint!r}: port must be 1-65535 (a random port 0 is not explicit)")
@@ -144,8 +154,10 @@ class BusConfig:
     """Zenoh session parameters.
 
     ``mode``: "client" (default; talks through a router), "peer" or "router". ``connect``/``listen``:
-    explicit ``tcp/HOST:PORT`` endpoints. ``connect_timeout_ms``: how long a client waits for its router
-    at open (-1 = forever, 0 = fail at once). ``multicast_scouting`` stays False except on purpose.
+    explicit ``tcp/HOST:PORT`` (or ``tls/HOST:PORT``) endpoints. ``connect_timeout_ms``: how long a client
+    waits for its router at open (-1 = forever, 0 = fail at once). ``multicast_scouting`` stays False
+    except on purpose. ``zenoh_config_file``: a Zenoh JSON5 config read first (TLS certificates, access
+    control); the keys above are set over it. Any ``tls/`` endpoint needs one.
     """
 
     mode: str = "client"
@@ -153,6 +165,7 @@ class BusConfig:
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
     connect_timeout_ms: int = 5000
+    zenoh_config_file: str = ""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -169,11 +182,18 @@ class BusConfig:
             raise ConfigError("bus: a client needs at least one connect endpoint")
         if self.mode == "router" and not self.listen:
             raise ConfigError("bus: a router needs at least one listen endpoint")
+        if not isinstance(self.zenoh_config_file, str):
+            raise ConfigError(f"bus.zenoh_config_file must be a path string, got {self.zenoh_config_file!r}")
+        tls = [e for e in (*self.connect, *self.listen) if e.startswith("tls/")]
+        if tls and not self.zenoh_config_file:
+            raise ConfigError(
+                f"bus: tls endpoints {tls} need bus.zenoh_config_file (the certificates; see common.security)"
+            )
 
     @classmethod
     def from_env(cls, base: BusConfig | None = None, environ: Mapping[str, str] | None = None) -> BusConfig:
-        """``base`` with SOFTSMITH_ZENOH_MODE / _CONNECT / _LISTEN applied where set (comma-separated;
-        an empty value means no endpoints)."""
+        """``base`` with SOFTSMITH_ZENOH_MODE / _CONNECT / _LISTEN (comma-separated; an empty value means
+        no endpoints) and SOFTSMITH_ZENOH_CONFIG_FILE applied where set."""
         base = base if base is not None else cls()
         env = os.environ if environ is None else environ
         changes: dict[str, Any] = {}
@@ -183,6 +203,8 @@ class BusConfig:
             changes["connect"] = _split_endpoints(env[ENV_CONNECT])
         if ENV_LISTEN in env:
             changes["listen"] = _split_endpoints(env[ENV_LISTEN])
+        if ENV_CONFIG_FILE in env:
+            changes["zenoh_config_file"] = env[ENV_CONFIG_FILE].strip()
         try:
             return dataclasses.replace(base, **changes)
         except ConfigError as exc:
@@ -208,8 +230,15 @@ def zenoh_config_entries(config: BusConfig) -> dict[str, Any]:
 
 
 def zenoh_config(config: BusConfig) -> zenoh.Config:
-    """A ``zenoh.Config`` for ``config`` (inspect with ``get_json(key)``)."""
-    conf = zenoh.Config()
+    """A ``zenoh.Config`` for ``config`` (inspect with ``get_json(key)``): ``zenoh_config_file`` if set
+    (a missing or invalid file is a ConfigError), then :func:`zenoh_config_entries` over it."""
+    if config.zenoh_config_file:
+        try:
+            conf = zenoh.Config.from_file(config.zenoh_config_file)
+        except (zenoh.ZError, OSError, ValueError) as exc:
+            raise ConfigError(f"bus.zenoh_config_file {config.zenoh_config_file!r}: {exc}") from exc
+    else:
+        conf = zenoh.Config()
     for key, value in zenoh_config_entries(config).items():
         conf.insert_json5(key, json.dumps(value))
     return conf

@@ -8,6 +8,15 @@ publish; returns whether it did anything) and ``status() -> dict``; :func:`serve
   ``softsmith/<robot>/<service>/config`` answering the service's effective config and status as JSON;
 - turns SIGINT / SIGTERM into a stop event (no work in the handler) and loops ``poll`` until it is set
   or the service says it is finished, sleeping briefly when a pass did nothing.
+
+A ``get`` with a payload on the config queryable is a write: the payload (a JSON object) goes to the
+service's ``configure(changes)`` if it has one (runtime switches such as the sim's fault injection),
+and the reply is the status after the change; a service without ``configure`` rejects writes.
+
+Per-service tables (``[controller_service]``, ``[predictor_service]``, ``[sim_service]``: the
+:data:`SERVICE_SECTIONS`) sit in the same TOML files and ``--set`` overrides as the run's config; every
+service is given all of them (the launcher passes one set of files and overrides) and
+:func:`load_with_service_sections` builds the tables a service owns and sets the others aside.
 """
 
 from __future__ import annotations
@@ -18,15 +27,65 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable
-from typing import Any, Protocol
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any, Protocol, TypeVar
 
-from common.bus import Bus, BusConfig, open_bus
+from common.bus import Bus, BusConfig, Publisher, open_bus
+from common.config import apply_overrides, build, merge, read_toml
+from common.errors import InputError
 from common.topics import Topics
 
 log = logging.getLogger("softsmith.service")
 
 IDLE_SLEEP_S = 0.0002
+
+#: the per-service config tables (each built by its own service; see the module docstring); ``servos``
+#: and ``tracker`` are the device services' tables
+SERVICE_SECTIONS = ("controller_service", "predictor_service", "sim_service", "servos", "tracker")
+
+T = TypeVar("T")
+
+
+def load_with_service_sections(
+    cls: type[T],
+    paths: Iterable[str | Path],
+    overrides: Iterable[str],
+    sections: Mapping[str, type],
+    *,
+    defaults: Iterable[str | Path] = (),
+) -> tuple[T, dict[str, Any]]:
+    """``cls`` from ``defaults`` (those that exist), the TOML files in ``paths`` (in order) and the
+    ``--set`` overrides, like :func:`common.config.load`, except the :data:`SERVICE_SECTIONS` tables:
+    those named in ``sections`` are built into their dataclasses (unknown keys are errors as everywhere),
+    the other services' tables are set aside. Returns ``(config, {section: params})``."""
+    data: dict[str, Any] = {}
+    for p in [*(d for d in defaults if Path(d).exists()), *paths]:
+        data = merge(data, read_toml(p))
+    data = apply_overrides(data, overrides)
+    tables = {name: data.pop(name, {}) for name in {*SERVICE_SECTIONS, *sections}}
+    own = {name: build(tp, tables[name], prefix=name) for name, tp in sections.items()}
+    return build(cls, data), own
+
+
+class CountingPublisher(Publisher):
+    """A publisher that counts the payloads it sent (``count``), so a service can report what it
+    published and a test can compare that with what the recorder wrote."""
+
+    def __init__(self, publisher: Publisher) -> None:
+        self.key = publisher.key
+        self.count = 0
+        self._publisher = publisher
+
+    def put(self, payload: bytes) -> None:
+        self._publisher.put(payload)
+        self.count += 1
+
+    def matched(self) -> bool:
+        return self._publisher.matched()
+
+    def close(self) -> None:
+        self._publisher.close()
 
 
 class Service(Protocol):
@@ -80,7 +139,7 @@ def serve(
     service = None
     try:
         service = make(bus)
-        bus.queryable(topics.config(service.name), lambda _payload: json.dumps(service.status()).encode())
+        bus.queryable(topics.config(service.name), lambda payload: _config_query(service, payload))
         token = bus.liveliness_token(topics.alive(service.name))
         log.info("%s: up on %s", service.name, topics.prefix)
         last_query = 0.0
@@ -101,3 +160,20 @@ def serve(
             service.close()
         if own_bus:
             bus.close()
+
+
+def _config_query(service: Service, payload: bytes | None) -> bytes:
+    """The config queryable: a read returns the status; a write (JSON object) goes to ``configure``."""
+    if payload is not None:
+        configure = getattr(service, "configure", None)
+        if configure is None:
+            raise InputError(f"{service.name} takes no runtime configuration")
+        try:
+            changes = json.loads(payload)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputError(f"{service.name}: configuration is not JSON: {exc}") from exc
+        if not isinstance(changes, dict):
+            raise InputError(f"{service.name}: configuration must be a JSON object, "
+                             f"got {type(changes).__name__}")
+        configure(changes)
+    return json.dumps(service.status()).encode()

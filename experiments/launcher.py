@@ -11,6 +11,17 @@
    ``metrics.json``, ``services.json`` (name, pid, command, exit code, final status) and ``logs/``;
    prints the same summary as ``softsmith experiment`` (``--json``: the same object, plus ``realtime``
    counters and ``run_dir``).
+
+``--devices pty`` (real time only) runs the emulated-hardware deployment instead: the sim keeps the arm
+behind a virtual NDI Aurora and Dynamixel bus on pseudo-terminals (``softsmith sim --devices pty``, paths
+in ``runs/<id>/devices.json``, stable links in ``runs/<id>/dev/``), and ``softsmith tracker`` and
+``softsmith servos`` run their real drivers on them; the device tables come from ``--devices-config``
+(default ``config/emulated.toml``) and the ``--set servos.*`` / ``--set tracker.*`` overrides, which go to
+the device services only. The run starts once both drivers report their device open. The tracker
+numbers its poses from 0 at the start, so the trace is rebuilt exactly as with the sim on the bus.
+
+``softsmith alive [SERVICE ...]`` (for healthchecks): exit 0 when the router answers and every named
+service's liveliness token is there, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -30,16 +41,23 @@ from typing import Any
 from tqdm import tqdm
 
 from common import messages as msg
-from common.bus import BusConfig, ZenohBus
-from common.errors import BusError, SoftsmithError
+from common.bus import DEFAULT_ENDPOINT, ENV_CONNECT, BusConfig, ZenohBus
+from common.errors import BusError, ConfigError, SoftsmithError
 from common.topics import Topics
 from experiments.bus_trace import metrics_of, trace_from_messages
 from experiments.commands import _overrides, add_config_arguments, print_table
-from experiments.config import GAIN_CHOICES, METHOD_CHOICES, check_choice, load_experiment_config
+from experiments.config import CONFIG_DIR, GAIN_CHOICES, METHOD_CHOICES, check_choice
 from services.recorder.mcap_io import read_mcap
 
 ALIVE_TIMEOUT_S = 90.0  # the first start compiles the numba kernels
 STOP_TIMEOUT_S = 10.0
+DEVICE_MODES = ("bus", "pty")
+#: top-level config tables that only the device services (sim --devices pty, tracker, servos) read
+DEVICE_SECTIONS = ("servos", "tracker")
+#: the services that own a device; stopped first
+DEVICE_DRIVERS = ("tracker", "servos")
+EMULATED_CONFIG = CONFIG_DIR / "emulated.toml"
+DEVICES_TIMEOUT_S = 60.0  # sim start-up (imports, arm reset) until its devices file is written
 
 
 def free_port() -> int:
@@ -66,6 +84,7 @@ class Child:
     proc: subprocess.Popen | None = None
     log_path: Path | None = None
     status: dict[str, Any] = field(default_factory=dict)
+    expected_exit: bool = False  # killed on purpose (fault injection): check_alive ignores it
 
     def record(self) -> dict[str, Any]:
         return {
@@ -92,35 +111,57 @@ class Stack:
                         PYTHONUNBUFFERED="1")
         self.env.pop("SOFTSMITH_ZENOH_LISTEN", None)
 
-    def start(self, name: str, args: list[str]) -> Child:
-        argv = [sys.executable, "-m", "common.cli", *args]
+    def start(self, name: str, args: list[str], *, env: dict[str, str] | None = None,
+              module: str = "common.cli") -> Child:
+        """Start ``python -m module *args`` as child ``name`` (log in logs/<name>.log); ``env`` adds to or
+        overrides the stack's environment for this child only (e.g. its own TLS config file)."""
+        argv = [sys.executable, "-m", module, *args]
         child = Child(name, argv, log_path=self.run_dir / "logs" / f"{name}.log")
-        with child.log_path.open("wb") as log_file:
-            child.proc = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT, env=self.env,
+        child_env = dict(self.env, **env) if env else self.env
+        with child.log_path.open("ab") as log_file:  # append: a restarted child keeps its earlier log
+            child.proc = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT, env=child_env,
                                           stdin=subprocess.DEVNULL)
         self.children.append(child)
         return child
 
+    def child(self, name: str) -> Child:
+        """The newest child called ``name`` (a restarted service appears once per start)."""
+        for c in reversed(self.children):
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
     def check_alive(self) -> None:
         for c in self.children:
-            if c.proc is not None and c.proc.poll() is not None:
+            if c.proc is not None and c.proc.poll() is not None and not c.expected_exit:
                 tail = c.log_path.read_text(errors="replace")[-2000:] if c.log_path else ""
                 raise BusError(f"service {c.name} exited with code {c.proc.returncode}; its log ends:\n{tail}")
 
     def stop(self) -> None:
-        # services first (they close their sessions), the router last
-        for group in (self.children[1:], self.children[:1]):
-            for c in group:
-                if c.proc is not None and c.proc.poll() is None:
-                    c.proc.send_signal(signal.SIGINT)
-            for c in group:
-                if c.proc is None:
-                    continue
-                try:
-                    c.proc.wait(timeout=STOP_TIMEOUT_S)
-                except subprocess.TimeoutExpired:
-                    c.proc.kill()
-                    c.proc.wait(timeout=5)
+        # the device drivers first (torque off while the servos - or their emulator - are still there),
+        # then the other services (they close their sessions), the router last
+        services = self.children[1:]
+        drivers = [c for c in services if c.name in DEVICE_DRIVERS]
+        for group in (drivers, [c for c in services if c not in drivers], self.children[:1]):
+            self._stop_group(group)
+
+    def stop_named(self, names: tuple[str, ...]) -> None:
+        """Stop the children called ``names`` (the others keep running)."""
+        self._stop_group([c for c in self.children if c.name in names])
+
+    @staticmethod
+    def _stop_group(group: list[Child]) -> None:
+        for c in group:
+            if c.proc is not None and c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGINT)
+        for c in group:
+            if c.proc is None:
+                continue
+            try:
+                c.proc.wait(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                c.proc.kill()
+                c.proc.wait(timeout=5)
 
 
 def add_up_arguments(parser: argparse.ArgumentParser) -> None:
@@ -139,14 +180,27 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--compare-baseline", action="store_true",
                         help="also run the baseline of the same config and seed in process and print both")
+    parser.add_argument("--devices", choices=DEVICE_MODES, default="bus",
+                        help="bus: the sim publishes poses itself; pty: the sim behind a virtual Aurora and "
+                        "Dynamixel bus, with the tracker and servos services on them (real time)")
+    parser.add_argument("--devices-config", action="append", default=None, metavar="FILE",
+                        help="--devices pty: TOML file(s) with the [servos] and [tracker] tables "
+                        "(default config/emulated.toml)")
     add_config_arguments(parser)
 
 
 def up(args: argparse.Namespace) -> int:
     check_choice("method", args.method, METHOD_CHOICES)
     check_choice("gain", args.gain, GAIN_CHOICES)
-    overrides = _overrides(args)
-    config = load_experiment_config(args.config, overrides)
+    pty = getattr(args, "devices", "bus") == "pty"
+    if pty and args.lockstep:
+        raise ConfigError("--devices pty runs in real time only: the virtual devices have no lockstep clock")
+    overrides, device_overrides = _split_device_overrides(_overrides(args))
+    if device_overrides and not pty:
+        raise ConfigError(f"{', '.join(device_overrides)}: device settings need --devices pty")
+    config = _load_run_config(args.config, overrides)
+    if pty:
+        _check_device_config(args, overrides, device_overrides)
     dt_s = config.arm.dt_s
     n_ticks = int(round(config.protocol.duration_s / dt_s))
     run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{args.method}-{args.gain}-seed{args.seed}"
@@ -169,7 +223,10 @@ def up(args: argparse.Namespace) -> int:
             stack.check_alive()
             raise BusError(f"the router did not open {stack.endpoint}")
         services = ["sim", "controller", "recorder"]
-        stack.start("sim", ["sim", *common_args, *clock, "--seed", str(args.seed)])
+        if pty:  # the sim's start-up overlaps the others'; its drivers follow once its devices exist
+            device_args, devices_file = _start_device_sim(stack, args, common_args, device_overrides, run_dir)
+        else:
+            stack.start("sim", ["sim", *common_args, *clock, "--seed", str(args.seed)])
         ctl_args = ["controller", *common_args, *clock, "--gain", args.gain]
         if args.method == "baseline":
             ctl_args.append("--baseline")
@@ -184,9 +241,15 @@ def up(args: argparse.Namespace) -> int:
                 viz_args.append("--serve")
             stack.start("viz", viz_args)
             services.append("viz")
+        if pty:
+            services += _start_device_drivers(stack, common_args, device_args, devices_file)
         with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
+            if pty:
+                _wait_devices_open(bus, stack, topics)
             protocol_s = _run_protocol(bus, stack, topics, services, run_id, n_ticks, out)
             statuses = {name: _query_status(bus, topics, name) for name in services}
+            if pty:  # the servos' feedback never stops: end it, so the recording can settle
+                stack.stop_named(DEVICE_DRIVERS)
             _wait_recorder_settled(bus, topics)
             statuses["recorder"] = _query_status(bus, topics, "recorder")
         for c in stack.children:
@@ -206,6 +269,7 @@ def up(args: argparse.Namespace) -> int:
     meta = {"method": args.method, "gain": args.gain, "seed": args.seed, "trajectory": config.trajectory.name,
             "duration_s": config.protocol.duration_s, "dt_s": dt_s, "delay_ticks": config.arm.delay_ticks,
             "transient_end_s": config.protocol.transient_end_s, "clock": "lockstep" if args.lockstep else "real time"}
+    meta["devices"] = "pty" if pty else "bus"
     items = ((key, payload) for key, _t, payload in read_mcap(run_dir / "run.mcap"))
     trace = trace_from_messages(items, topics=topics, meta=meta, delay_ticks=config.arm.delay_ticks, dt_s=dt_s,
                                 allow_gaps=not args.lockstep)
@@ -217,6 +281,7 @@ def up(args: argparse.Namespace) -> int:
         "duration_s": config.protocol.duration_s, **metrics.as_dict(), "wall_s": round(wall_s, 3),
         "realtime": {
             "clock": meta["clock"],
+            "devices": meta["devices"],
             "ticks": len(trace),
             "protocol_wall_s": round(protocol_s, 3),
             "ticks_per_s": round(len(trace) / protocol_s, 1) if protocol_s > 0 else None,
@@ -247,6 +312,95 @@ def up(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     return 0
+
+
+def _load_run_config(paths: list[str], overrides: list[str]):
+    """The run's ExperimentConfig; the per-service tables ([controller_service], [predictor_service],
+    [sim_service]) are built too, so a bad key fails here, before any process starts."""
+    from common.service import load_with_service_sections
+    from experiments.config import ExperimentConfig, default_config_path
+    from services.controller.service import ControllerServiceParams
+    from services.predictor.service import PredictorServiceParams
+    from services.sim.service import SimServiceParams
+
+    sections = {"controller_service": ControllerServiceParams, "predictor_service": PredictorServiceParams,
+                "sim_service": SimServiceParams}
+    config, _own = load_with_service_sections(ExperimentConfig, paths, overrides, sections,
+                                              defaults=[default_config_path()])
+    return config
+
+
+def _split_device_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
+    """(experiment overrides, device overrides): ``servos.*``/``tracker.*`` go to the device services only."""
+    device = [o for o in overrides if o.split("=", 1)[0].strip().split(".")[0] in DEVICE_SECTIONS]
+    return [o for o in overrides if o not in device], device
+
+
+def _device_files(args: argparse.Namespace) -> list[str]:
+    return [str(f) for f in (args.devices_config or [EMULATED_CONFIG])]
+
+
+def _check_device_config(args: argparse.Namespace, overrides: list[str], device_overrides: list[str]) -> None:
+    """Build the device services' tables as they will, so a bad device key fails before any process starts."""
+    from services.servos.service import load_servos_config
+    from services.sim.device_service import load_device_sim_config
+    from services.tracker.service import load_tracker_config
+
+    paths, sets = [*args.config, *_device_files(args)], [*overrides, *device_overrides]
+    load_servos_config(paths, sets)
+    load_tracker_config(paths, sets)
+    load_device_sim_config(paths, sets)
+
+
+def _start_device_sim(stack: Stack, args: argparse.Namespace, common_args: list[str],
+                      device_overrides: list[str], run_dir: Path) -> tuple[list[str], Path]:
+    """Start the sim behind virtual devices; returns the device services' extra arguments and the file
+    the sim will write the device paths to."""
+    device_args = []
+    for f in _device_files(args):
+        device_args += ["--config", f]
+    for o in device_overrides:
+        device_args += ["--set", o]
+    devices_file = run_dir / "devices.json"
+    stack.start("sim", ["sim", *common_args, *device_args, "--devices", "pty", "--devices-file",
+                        str(devices_file), "--link-dir", str(run_dir / "dev"), "--seed", str(args.seed)])
+    return device_args, devices_file
+
+
+def _start_device_drivers(stack: Stack, common_args: list[str], device_args: list[str],
+                          devices_file: Path) -> list[str]:
+    """Wait for the sim's device paths, start tracker and servos on them; returns their names."""
+    deadline = time.monotonic() + DEVICES_TIMEOUT_S
+    while not devices_file.exists():
+        stack.check_alive()
+        if time.monotonic() > deadline:
+            raise BusError(f"the sim did not write {devices_file} within {DEVICES_TIMEOUT_S:.0f} s")
+        time.sleep(0.05)
+    paths = json.loads(devices_file.read_text())
+    # the port goes last so it wins over any port in the device config
+    stack.start("tracker", ["tracker", *common_args, *device_args, "--wait-start",
+                            "--set", f"tracker.aurora.port={json.dumps(paths['aurora'])}"])
+    stack.start("servos", ["servos", *common_args, *device_args,
+                           "--set", f"servos.bus.port={json.dumps(paths['dynamixel'])}"])
+    return ["tracker", "servos"]
+
+
+def _wait_devices_open(bus, stack: Stack, topics: Topics) -> None:
+    """Wait until the tracker and servos services are alive and report their device open."""
+    deadline = time.monotonic() + ALIVE_TIMEOUT_S
+    names = DEVICE_DRIVERS
+    statuses: dict[str, dict[str, Any]] = {}
+    while True:
+        stack.check_alive()
+        if bus.wait_alive([topics.alive(n) for n in names], timeout_s=1.0):
+            statuses = {n: _query_status(bus, topics, n) for n in names}
+            if all(st.get("connected") for st in statuses.values()):
+                return
+        if time.monotonic() > deadline:
+            faults = "; ".join(f"{n}: {st.get('fault', 'no status')}" for n, st in statuses.items())
+            raise BusError(f"the device services did not open their devices within {ALIVE_TIMEOUT_S:.0f} s "
+                           f"({faults or 'not alive'})")
+        time.sleep(0.05)
 
 
 def _run_protocol(bus, stack: Stack, topics: Topics, services: list[str], run_id: str, n_ticks: int, out) -> float:
@@ -318,4 +472,45 @@ def _write_services(run_dir: Path, stack: Stack) -> None:
     (run_dir / "services.json").write_text(json.dumps([c.record() for c in stack.children], indent=2))
 
 
-__all__ = ["up", "add_up_arguments", "Stack", "free_port"]
+# ---------------------------------------------------------------------------------------------------
+# ``softsmith alive``: the healthcheck
+
+
+def add_alive_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("services", nargs="*", metavar="SERVICE",
+                        help="services whose liveliness token must be present (none: only the router)")
+    parser.add_argument("--robot", default="sim0", help="robot name: the namespace softsmith/<robot>")
+    parser.add_argument("--connect", action="append", default=[], metavar="tcp/HOST:PORT",
+                        help=f"router endpoint(s) (default ${ENV_CONNECT} or {DEFAULT_ENDPOINT})")
+    parser.add_argument("--timeout", type=float, default=3.0, metavar="S",
+                        help="how long to wait (default 3 s)")
+
+
+def alive(args: argparse.Namespace) -> int:
+    """Exit 0 if a client session to the router opens and every named service is alive, else 1.
+
+    Always a client, whatever SOFTSMITH_ZENOH_MODE says (the router's container checks the router
+    through its own listen endpoint); endpoints from ``--connect``, else SOFTSMITH_ZENOH_CONNECT.
+    """
+    if not args.timeout > 0:
+        raise ConfigError(f"--timeout must be > 0, got {args.timeout}")
+    topics = Topics(args.robot)
+    keys = [topics.alive(name) for name in args.services]
+    env = os.environ.get(ENV_CONNECT, DEFAULT_ENDPOINT)
+    connect = args.connect or [e.strip() for e in env.split(",") if e.strip()]
+    config = BusConfig(mode="client", connect=tuple(connect), connect_timeout_ms=int(args.timeout * 1000))
+    router = ", ".join(connect)
+    try:
+        with ZenohBus(config) as bus:
+            if bus.wait_alive(keys, timeout_s=args.timeout):
+                print(f"alive: router {router}" + (f"; {', '.join(args.services)}" if keys else ""))
+                return 0
+            missing = [name for name, key in zip(args.services, keys, strict=True) if not bus.alive(key)]
+    except BusError as exc:
+        print(f"not alive: router {router} does not answer ({exc})")
+        return 1
+    print(f"not alive: {', '.join(missing) or 'a token came and went'} (router {router})")
+    return 1
+
+
+__all__ = ["up", "add_up_arguments", "alive", "add_alive_arguments", "Stack", "free_port"]

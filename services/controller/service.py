@@ -4,35 +4,58 @@ Per pose x_k (``tracker/pose``): wait a bounded time for the predictor's correct
 (``predictor/correction``), compute u_k = Controller.step(k, x_k, y_hat_k), publish ``servos/command``
 (express) and ``controller/state`` (reference, error, predicted pose, mode).
 
-Which correction (``mode`` in the state):
+Which correction (``mode`` in the state); every mode but ``fresh`` and ``stale`` is the baseline law for
+that tick (y_hat_k = 0):
 
-- ``fresh``: the correction of tick k arrived (and is marked healthy) in time;
-- ``stale``: it did not: the newest healthy correction no older than ``STALE_TICKS`` is used;
-- ``none``: nothing usable - the baseline law for this tick (y_hat = 0);
+- ``fresh``: the correction of tick k arrived in time, marked healthy, finite and (gate on) certain;
+- ``stale``: it did not arrive in time: the newest usable correction no older than ``stale_ticks``;
+- ``none``: nothing usable arrived - the predictor is late, or absent (its liveliness token is gone:
+  then the controller does not wait at all, so a dead predictor costs no latency);
+- ``unhealthy``: the correction of tick k says ``healthy=False`` (or is not finite);
+- ``uncertain``: the variance gate is on and the predictive standard deviation of tick k exceeds
+  ``max_position_std_m`` (any position component) or ``max_rotation_std_rad`` (any rotation one);
 - ``baseline``: the run has no predictor.
 
-The wait is ``CORRECTION_WAIT_S`` in real time (the predictor answers in well under a millisecond on
+The wait is ``correction_wait_s`` in real time (the predictor answers in well under a millisecond on
 loopback) and ``LOCKSTEP_WAIT_S`` in lockstep, where it only guards against a dead predictor.
 The reference is the configured trajectory centred on the first pose, or (``--external-reference``)
 the ``controller/reference`` stream, held when it goes stale.
+
+Tracker watchdog (real time): with no valid pose for ``tracker_timeout_s`` the tracker is *stale*: the
+controller commands nothing (so the servos' own watchdog holds and then parks them), reports
+``tracker: "stale"`` in its status, counts the event and publishes one ``controller/state`` of its last
+tick with mode ``tracker_stale``. When poses come back it resumes by itself: the STSMC integral is
+cleared and the previous command u_{k-1} is re-initialised to the goal the servos hold now (the newest
+``servos/applied``), so the error integrated while blind does not kick the arm. A pose with
+``valid=False`` (the tracker flagged it) is never acted on. After the run's ``RunControl("stop")``
+silence is expected and not watched.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import threading
 import time
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from common import messages as msg
 from common.bus import Bus
-from common.errors import InputError
-from common.service import add_service_arguments, bus_config_from_args, install_stop_signals, serve
+from common.errors import ConfigError, InputError
+from common.service import (
+    CountingPublisher,
+    add_service_arguments,
+    bus_config_from_args,
+    install_stop_signals,
+    load_with_service_sections,
+    serve,
+)
 from common.topics import Topics
-from experiments.config import GAIN_CHOICES, ExperimentConfig, check_choice, load_experiment_config
+from experiments.config import GAIN_CHOICES, ExperimentConfig, check_choice, default_config_path
 from services.controller.controller import GAIN_FACTORS, Controller
 from services.controller.sindy import SindyModel
 from services.controller.trajectories import StreamedReference, make_trajectory
@@ -42,6 +65,43 @@ log = logging.getLogger("softsmith.controller")
 CORRECTION_WAIT_S = 0.008
 LOCKSTEP_WAIT_S = 2.0
 STALE_TICKS = 3
+MODES = ("fresh", "stale", "none", "unhealthy", "uncertain", "baseline")
+_BUFFER_TICKS = 64  # corrections and pending poses kept (bounded memory)
+
+
+@dataclass(frozen=True)
+class ControllerServiceParams:
+    """``[controller_service]``: fallback and watchdog settings of the controller service.
+
+    ``correction_wait_s``: real-time wait for the correction of tick k; ``stale_ticks``: how old a
+    correction may be to stand in for a late one. ``variance_gate``: refuse corrections whose predictive
+    standard deviation exceeds ``max_position_std_m`` / ``max_rotation_std_rad`` in any component.
+    Off by default, as measured on normal runs (in process, default config, ldn3 and hist7, medium and
+    high gain, seeds 0-1, after the first second): the largest position std per tick is 0.8-2.0 mm at
+    the median and at most 0.9-4.8 mm, the rotation std at most 0.007-0.028 rad; within a run it varies
+    by a factor 1.05-2.6 and correlates only weakly with the actual error (r = 0.1-0.4), so a gate tight
+    enough to act on a normal run would throw good corrections away. The defaults (about 3x the largest
+    normal values) only catch a model whose uncertainty has blown up. ``tracker_timeout_s``: no valid
+    pose for this long (real time) = the tracker is stale.
+    """
+
+    correction_wait_s: float = CORRECTION_WAIT_S
+    stale_ticks: int = STALE_TICKS
+    variance_gate: bool = False
+    max_position_std_m: float = 0.015
+    max_rotation_std_rad: float = 0.1
+    tracker_timeout_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("correction_wait_s", "max_position_std_m", "max_rotation_std_rad", "tracker_timeout_s"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ConfigError(f"controller_service.{name} must be positive and finite, got {value!r}")
+        n = self.stale_ticks
+        if isinstance(n, bool) or not isinstance(n, int) or not n >= 0:
+            raise ConfigError(f"controller_service.stale_ticks must be an integer >= 0, got {n!r}")
+        if not self.stale_ticks < _BUFFER_TICKS // 2:
+            raise ConfigError(f"controller_service.stale_ticks must be < {_BUFFER_TICKS // 2}")
 
 
 class ControllerService:
@@ -58,11 +118,11 @@ class ControllerService:
         topics: Topics,
         external_reference: bool = False,
         model: SindyModel | None = None,
+        params: ControllerServiceParams | None = None,
     ) -> None:
-        from dataclasses import replace
-
         check_choice("gain", gain, GAIN_CHOICES)
         self.config = config
+        self.service_params = params if params is not None else ControllerServiceParams()
         self.gain = gain
         self.lockstep = lockstep
         self.use_predictor = use_predictor
@@ -77,18 +137,33 @@ class ControllerService:
         self.controller: Controller | None = None  # built on the first pose (the trajectory is centred on it)
         self.reference: StreamedReference | None = None
         self.decode = msg.DecodeCounter()
+        self._bus = bus
+        self._predictor_alive_key = topics.alive("predictor")
         self._poses = bus.queue(topics.pose, 4096)
         self._corrections = bus.queue(topics.correction, 4096)
         self._references = bus.queue(topics.reference, 256)
-        self._command_pub = bus.publisher(topics.servo_command, express=True)
-        self._state_pub = bus.publisher(topics.controller_state)
+        self._applied = bus.latest(topics.servo_applied)
+        self._run_control = bus.queue(topics.run_control, 64)
+        self.run_over = False  # after the sim's RunControl("stop") silence is expected, not a fault
+        self._command_pub = CountingPublisher(bus.publisher(topics.servo_command, express=True))
+        self._state_pub = CountingPublisher(bus.publisher(topics.controller_state))
+        if use_predictor:
+            bus.wait_alive([self._predictor_alive_key], 0.0)  # declares the liveliness watch now
         self._by_tick: dict[int, msg.Correction] = {}
         self._pending: list[msg.Pose] = []
         self._pending_since_s = 0.0
         self._last_tick = -1
         self._last_command: bytes | None = None
-        self.modes: dict[str, int] = {"fresh": 0, "stale": 0, "none": 0, "baseline": 0}
+        self._last_state: msg.ControllerState | None = None
+        self._applied_goal: np.ndarray | None = None
+        self._last_pose_s: float | None = None
+        self.tracker_stale = False
+        self.tracker_stale_events = 0
+        self._resume = False
+        self.modes: dict[str, int] = dict.fromkeys(MODES, 0)
+        self.fallback_absent = 0  # 'none' ticks with no predictor alive (the others: it was late)
         self.rejected_inputs = 0
+        self.invalid_poses = 0
 
     def poll(self, now_s: float) -> bool:
         busy = False
@@ -97,27 +172,44 @@ class ControllerService:
             if m is not None:
                 self._by_tick[m.tick] = m
                 busy = True
-        if len(self._by_tick) > 64:
-            for t in sorted(self._by_tick)[:-32]:
+        if len(self._by_tick) > _BUFFER_TICKS:  # bounded memory: keep the newest half
+            for t in sorted(self._by_tick)[: -_BUFFER_TICKS // 2]:
                 del self._by_tick[t]
         for _key, payload in self._references.drain():
             m = self.decode.decode(payload, msg.Reference)
             if m is not None and self.reference is not None:
                 self.reference.update(m.tick * self.dt_s, m.pose, m.rate)
+        for _key, payload in self._run_control.drain():
+            m = self.decode.decode(payload, msg.RunControl)
+            if m is not None:
+                self.run_over = m.command == "stop"
+        applied = self._applied.take()
+        if applied is not None:
+            m = self.decode.decode(applied, msg.ServoApplied)
+            if m is not None:
+                self._applied_goal = m.goal_rad
         for _key, payload in self._poses.drain():
             m = self.decode.decode(payload, msg.Pose)
             if m is None:
                 continue
             busy = True
+            if not m.valid:
+                self.invalid_poses += 1  # flagged by the tracker: not a pose to act on
+                continue
             if m.tick <= self._last_tick:
                 if m.tick == self._last_tick and self._last_command is not None:
                     self._command_pub.put(self._last_command)  # a re-sent pose: command again
                 continue
+            self._last_pose_s = now_s
+            if self.tracker_stale:
+                self._tracker_back(m.tick)
             if not self._pending:
                 self._pending_since_s = now_s
             self._pending.append(m)
         if not self.lockstep and len(self._pending) > 1:
             self._pending = self._pending[-1:]  # real time: act on the newest pose only
+        elif len(self._pending) > _BUFFER_TICKS:
+            self._pending = self._pending[-_BUFFER_TICKS:]
         while self._pending:
             pose = self._pending[0]
             choice = self._correction_for(pose.tick, now_s)
@@ -127,22 +219,77 @@ class ControllerService:
             self._pending_since_s = now_s
             self._command(pose, *choice)
             busy = True
+        if not self.lockstep:
+            self._watch_tracker(now_s)
         return busy
 
+    # -- the correction of tick k and the fallbacks
+
     def _correction_for(self, k: int, now_s: float) -> tuple[str, np.ndarray | None] | None:
-        """(mode, correction) for tick k, or None to keep waiting."""
+        """(mode, correction) for tick k, or None to keep waiting (see the module docstring)."""
         if not self.use_predictor:
             return "baseline", None
         c = self._by_tick.get(k)
-        if c is not None and c.healthy:
-            return "fresh", c.delta_pose
-        wait = LOCKSTEP_WAIT_S if self.lockstep else CORRECTION_WAIT_S
-        if c is None and now_s - self._pending_since_s < wait:
+        if c is not None:
+            verdict = self._judge(c)
+            return (verdict, c.delta_pose) if verdict == "fresh" else (verdict, None)
+        alive = self._bus.wait_alive([self._predictor_alive_key], 0.0)
+        wait = LOCKSTEP_WAIT_S if self.lockstep else self.service_params.correction_wait_s
+        # In lockstep the wait is the only guard (services built without liveliness tokens still work).
+        if (alive or self.lockstep) and now_s - self._pending_since_s < wait:
             return None
-        usable = [t for t, m in self._by_tick.items() if k - STALE_TICKS <= t < k and m.healthy]
+        oldest = k - self.service_params.stale_ticks
+        usable = [t for t, m in self._by_tick.items() if oldest <= t < k and self._judge(m) == "fresh"]
         if usable:
             return "stale", self._by_tick[max(usable)].delta_pose
+        if not alive:
+            self.fallback_absent += 1
         return "none", None
+
+    def _judge(self, c: msg.Correction) -> str:
+        """'fresh' if the correction may be used, else why not ('unhealthy' or 'uncertain')."""
+        if not c.healthy or not (np.all(np.isfinite(c.delta_pose)) and np.all(np.isfinite(c.variance))):
+            return "unhealthy"
+        p = self.service_params
+        if p.variance_gate:
+            std = np.sqrt(np.maximum(c.variance, 0.0))
+            if np.any(std[:3] > p.max_position_std_m) or np.any(std[3:] > p.max_rotation_std_rad):
+                return "uncertain"
+        return "fresh"
+
+    # -- the tracker watchdog
+
+    def _watch_tracker(self, now_s: float) -> None:
+        if self.tracker_stale or self._last_pose_s is None or self.run_over:
+            return
+        silence_s = now_s - self._last_pose_s
+        if silence_s <= self.service_params.tracker_timeout_s:
+            return
+        self.tracker_stale = True
+        self.tracker_stale_events += 1
+        self._pending.clear()
+        log.warning("controller: no valid pose for %.3f s: tracker stale, commanding nothing", silence_s)
+        if self._last_state is not None:
+            s = self._last_state
+            state = msg.ControllerState(s.tick, time.time_ns(), s.reference, s.error, s.predicted_pose,
+                                        "tracker_stale")
+            self._state_pub.put(msg.encode(state))
+
+    def _tracker_back(self, k: int) -> None:
+        self.tracker_stale = False
+        self._resume = True
+        log.info("controller: poses are back (tick %d): resuming", k)
+
+    def _resume_from_hold(self) -> None:
+        """Clear the STSMC integral and restart from the goal the servos hold (the newest applied)."""
+        assert self.controller is not None
+        bias = self.controller.rate_bias  # the rest-rate bias of the run's start stays valid
+        held = self._applied_goal if self._applied_goal is not None else self.controller.u_rad
+        self.controller.reset(held)
+        self.controller.rate_bias = bias
+        self._resume = False
+
+    # -- one command
 
     def _command(self, pose: msg.Pose, mode: str, correction: np.ndarray | None) -> None:
         k = pose.tick
@@ -155,7 +302,12 @@ class ControllerService:
                 trajectory = make_trajectory(self.config.trajectory, x)
             self.controller = Controller(self.model, self.params, trajectory, dt_s=self.dt_s, lower_rad=self.lower,
                                          upper_rad=self.upper)
-            self.controller.reset(self.u_init, x)
+            # a controller (re)started mid-run takes over from the goal the servos hold
+            u0 = self._applied_goal if (k > 0 and self._applied_goal is not None) else self.u_init
+            self.controller.reset(u0, x)
+            self._resume = False
+        if self._resume:
+            self._resume_from_hold()
         try:
             out = self.controller.step(k, x, correction)
         except InputError as exc:
@@ -170,6 +322,7 @@ class ControllerService:
         self.modes[mode] += 1
         state = msg.ControllerState(k, stamp, out.reference, out.error, out.predicted_pose, mode)
         self._state_pub.put(msg.encode(state))
+        self._last_state = state
 
     def status(self) -> dict[str, Any]:
         return {
@@ -179,8 +332,13 @@ class ControllerService:
             "use_predictor": self.use_predictor,
             "last_tick": self._last_tick,
             "modes": dict(self.modes),
+            "fallback_absent": self.fallback_absent,
+            "tracker": "stale" if self.tracker_stale else "ok",
+            "tracker_stale_events": self.tracker_stale_events,
+            "invalid_poses": self.invalid_poses,
             "rejected_inputs": self.rejected_inputs,
             "rejected_messages": self.decode.rejected,
+            "published": {p.key: p.count for p in (self._command_pub, self._state_pub)},
         }
 
     def close(self) -> None:
@@ -196,14 +354,18 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def controller(args: argparse.Namespace) -> int:
-    config = load_experiment_config(args.config, args.overrides)
+    config, own = load_with_service_sections(
+        ExperimentConfig, args.config, args.overrides, {"controller_service": ControllerServiceParams},
+        defaults=[default_config_path()],
+    )
     topics = Topics(args.robot)
     stop = threading.Event()
     install_stop_signals(stop)
     serve(
         lambda bus: ControllerService(bus, config, gain=args.gain, use_predictor=not args.baseline,
                                       lockstep=args.lockstep, topics=topics,
-                                      external_reference=args.external_reference),
+                                      external_reference=args.external_reference,
+                                      params=own["controller_service"]),
         bus_config=bus_config_from_args(args),
         robot=args.robot,
         stop=stop,

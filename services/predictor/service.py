@@ -11,33 +11,81 @@ shares scratch buffers). ``predictor/stats`` every ``STATS_EVERY`` ticks: dictio
 In real time the applied command of tick k-1 may not be in yet when x_k arrives: the newest applied
 command older than k is used instead and counted (``applied_late``). A pose seen twice (the lockstep sim
 re-sends when it hears nothing) gets its correction again, unchanged.
+
+Fault tolerance:
+
+- bad inputs (NaN/Inf poses never decode; a pose or command the predictor rejects) are counted and skipped;
+  a non-finite or exploding prediction (normalised |mean| above ``max_abs_normalised``) is answered with
+  ``healthy=False`` and a zero correction, so the controller falls back for that tick;
+- a diverged model (``KRLST.healthy()`` false after an update, or an exploding prediction) is emptied and
+  relearned from the next pair (:meth:`LearnedSmithPredictor.relearn`), counted in ``relearns`` (status);
+- bounded memory: the model has a fixed budget, the buffers keep the newest ticks, the training queue
+  holds at most ``max_queued_pairs`` (the oldest is dropped and counted when the worker falls behind);
+- ``--snapshot PATH``: the learned state is written to PATH atomically every ``snapshot_every_s`` (when it
+  changed) and at exit; a predictor started with an existing PATH resumes from it (same config only),
+  so a restarted predictor corrects at once instead of learning from zero.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import queue
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from common import messages as msg
 from common.bus import Bus
-from common.errors import InputError
-from common.service import add_service_arguments, bus_config_from_args, install_stop_signals, serve
+from common.errors import ConfigError, InputError, RecordingError
+from common.service import (
+    CountingPublisher,
+    add_service_arguments,
+    bus_config_from_args,
+    install_stop_signals,
+    load_with_service_sections,
+    serve,
+)
 from common.topics import Topics
-from experiments.config import ExperimentConfig, load_experiment_config
+from experiments.config import ExperimentConfig, default_config_path
 from services.controller.observer import VelocityObserver
 from services.predictor.smith import LearnedSmithPredictor, Prediction, TrainingPair
+from services.predictor.snapshot import capture, resume_from, save_snapshot
 
 log = logging.getLogger("softsmith.predictor")
 
 STATS_EVERY = 25
 APPLIED_WAIT_S = 2.0  # lockstep: how long to wait for u_{k-1} before using the newest one
+_BUFFER_TICKS = 64
+
+
+@dataclass(frozen=True)
+class PredictorServiceParams:
+    """``[predictor_service]``: health and snapshot settings of the predictor service.
+
+    ``max_abs_normalised``: a prediction whose normalised mean (y_hat / target_scale, order 1 by
+    construction) exceeds this in any component is "exploding" (50 = 25 cm of tip motion in 0.14 s with
+    the default scales). ``snapshot_every_s``: how often the learned state is written (with
+    ``--snapshot``). ``max_queued_pairs``: bound of the real-time training queue.
+    """
+
+    max_abs_normalised: float = 50.0
+    snapshot_every_s: float = 2.0
+    max_queued_pairs: int = 256
+
+    def __post_init__(self) -> None:
+        for name in ("max_abs_normalised", "snapshot_every_s"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ConfigError(f"predictor_service.{name} must be positive and finite, got {value!r}")
+        n = self.max_queued_pairs
+        if isinstance(n, bool) or not isinstance(n, int) or not n >= 1:
+            raise ConfigError(f"predictor_service.max_queued_pairs must be an integer >= 1, got {n!r}")
 
 
 def _warm_up(params, config: ExperimentConfig) -> None:
@@ -52,31 +100,52 @@ def _warm_up(params, config: ExperimentConfig) -> None:
 class PredictorService:
     name = "predictor"
 
-    def __init__(self, bus: Bus, config: ExperimentConfig, *, method: str, lockstep: bool, topics: Topics) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        config: ExperimentConfig,
+        *,
+        method: str,
+        lockstep: bool,
+        topics: Topics,
+        params: PredictorServiceParams | None = None,
+        snapshot_path: str | Path | None = None,
+    ) -> None:
         self.lockstep = lockstep
         self.finished = False
-        params = config.predictor
-        if params.features.method != method:
-            params = replace(params, features=replace(params.features, method=method))
+        self.service_params = params if params is not None else PredictorServiceParams()
+        predictor_params = config.predictor
+        if predictor_params.features.method != method:
+            features = replace(predictor_params.features, method=method)
+            predictor_params = replace(predictor_params, features=features)
         self.method = method
         self.dt_s = config.arm.dt_s
-        self.predictor = LearnedSmithPredictor(params, n_servos=6, delay_ticks=config.arm.delay_ticks, dt_s=self.dt_s)
+        self.predictor = LearnedSmithPredictor(predictor_params, n_servos=6,
+                                               delay_ticks=config.arm.delay_ticks, dt_s=self.dt_s)
         self.u_init = np.full(6, config.arm.initial_command_rad)
-        _warm_up(params, config)
+        _warm_up(predictor_params, config)
         self.predictor.reset(self.u_init)
+        self.snapshot_path = Path(snapshot_path) if snapshot_path else None
+        self.snapshot_loaded: dict[str, Any] | None = None
+        self.snapshot_error = ""
+        self.snapshots_written = 0
+        self.snapshot_write_errors = 0
+        self._snapshot_updates = -1  # predictor.updates at the last snapshot
+        self._last_snapshot_s = time.monotonic()
+        if self.snapshot_path is not None and self.snapshot_path.exists():
+            self._resume()
         self.observer = VelocityObserver(config.observer, self.dt_s)
         self._observer_ready = False
         self._lock = threading.Lock()
-        self._pairs: queue.Queue[TrainingPair | None] = queue.Queue()
-        self._worker: threading.Thread | None = None
-        if not lockstep:
-            self._worker = threading.Thread(target=self._train_forever, name="krlst-train", daemon=True)
-            self._worker.start()
+        self._pairs: queue.Queue[TrainingPair | None] = queue.Queue(
+            maxsize=self.service_params.max_queued_pairs)
+        self.pairs_dropped = 0
+        self.relearns = 0
         self.decode = msg.DecodeCounter()
         self._poses = bus.queue(topics.pose, 4096)
         self._applied = bus.queue(topics.servo_applied, 4096)
-        self._correction_pub = bus.publisher(topics.correction, express=True)
-        self._stats_pub = bus.publisher(topics.predictor_stats)
+        self._correction_pub = CountingPublisher(bus.publisher(topics.correction, express=True))
+        self._stats_pub = CountingPublisher(bus.publisher(topics.predictor_stats))
         self._applied_by_tick: dict[int, np.ndarray] = {}
         self._pending: list[msg.Pose] = []
         self._pending_since_s = 0.0
@@ -87,6 +156,23 @@ class PredictorService:
         self.applied_late = 0
         self.rejected_inputs = 0
         self.unhealthy = 0
+        self._worker: threading.Thread | None = None
+        if not lockstep:
+            self._worker = threading.Thread(target=self._train_forever, name="krlst-train", daemon=True)
+            self._worker.start()
+
+    def _resume(self) -> None:
+        """Start from the snapshot at ``snapshot_path``; a bad or foreign one is logged and ignored."""
+        assert self.snapshot_path is not None
+        try:
+            self.snapshot_loaded = resume_from(self.snapshot_path, self.predictor)
+        except (RecordingError, ConfigError) as exc:
+            self.snapshot_error = str(exc)
+            log.warning("predictor: not resuming from %s (starting from zero): %s", self.snapshot_path, exc)
+            return
+        self._snapshot_updates = self.predictor.updates
+        log.info("predictor: resumed from %s (%d bases, %d updates)", self.snapshot_path,
+                 self.snapshot_loaded["dictionary_size"], self.snapshot_loaded["updates"])
 
     # -- loop
     def poll(self, now_s: float) -> bool:
@@ -96,8 +182,8 @@ class PredictorService:
             if m is not None:
                 self._applied_by_tick[m.tick] = m.goal_rad
                 busy = True
-        if len(self._applied_by_tick) > 64:  # bounded memory: keep the newest
-            for t in sorted(self._applied_by_tick)[:-32]:
+        if len(self._applied_by_tick) > _BUFFER_TICKS:  # bounded memory: keep the newest
+            for t in sorted(self._applied_by_tick)[: -_BUFFER_TICKS // 2]:
                 del self._applied_by_tick[t]
         for _key, payload in self._poses.drain():
             m = self.decode.decode(payload, msg.Pose)
@@ -111,6 +197,8 @@ class PredictorService:
             if not self._pending:
                 self._pending_since_s = now_s
             self._pending.append(m)
+        if len(self._pending) > _BUFFER_TICKS:  # only if u_{k-1} never comes: answer the newest
+            self._pending = self._pending[-_BUFFER_TICKS:]
         while self._pending:
             pose = self._pending[0]
             u_prev = self._applied_for(pose.tick, now_s)
@@ -145,11 +233,14 @@ class PredictorService:
             with self._lock:
                 z, pair = self.predictor.prepare(k, x, xdot, u_prev)
                 pred = self.predictor.infer(k, z)
+                bound = self.service_params.max_abs_normalised
+                healthy = not self.predictor.diverged(pred, max_abs_normalised=bound)
+                if not healthy:
+                    self._relearn(f"tick {k}: prediction not finite or beyond the bound")
         except InputError as exc:
             self.rejected_inputs += 1
             log.warning("predictor: tick %d rejected: %s", k, exc)
             return
-        healthy = bool(np.all(np.isfinite(pred.correction)) and np.all(np.isfinite(pred.variance)))
         if not healthy:
             self.unhealthy += 1
             pred = Prediction(k, np.zeros(6), np.full(6, 1.0), trained=False)
@@ -161,14 +252,36 @@ class PredictorService:
         if pair is not None:
             if self.lockstep:
                 self._learn(pair)
+                self._maybe_snapshot(time.monotonic())
             else:
-                self._pairs.put(pair)
+                self._enqueue(pair)
         if k % STATS_EVERY == 0:
             self._publish_stats(k, pred)
+
+    def _enqueue(self, pair: TrainingPair) -> None:
+        """Hand a pair to the worker; when it is behind by ``max_queued_pairs``, drop the oldest."""
+        while True:
+            try:
+                self._pairs.put_nowait(pair)
+                return
+            except queue.Full:
+                try:
+                    self._pairs.get_nowait()
+                    self.pairs_dropped += 1
+                except queue.Empty:
+                    pass
+
+    def _relearn(self, why: str) -> None:
+        """Called under the lock: empty the diverged model; it relearns from the next pair."""
+        self.predictor.relearn()
+        self.relearns += 1
+        log.warning("predictor: model diverged (%s): emptied, relearning (%d so far)", why, self.relearns)
 
     def _learn(self, pair: TrainingPair) -> None:
         with self._lock:
             self.predictor.learn(pair)
+            if self.predictor.diverged():
+                self._relearn(f"after the update of tick {pair.tick}")
         self.last_trained_tick = pair.tick
 
     def _train_forever(self) -> None:
@@ -181,6 +294,28 @@ class PredictorService:
             except InputError as exc:  # a pair that does not fit is dropped and counted
                 self.rejected_inputs += 1
                 log.warning("predictor: training pair of tick %d rejected: %s", pair.tick, exc)
+            self._maybe_snapshot(time.monotonic())
+
+    def _maybe_snapshot(self, now_s: float, *, force: bool = False) -> None:
+        """Write the snapshot if one is configured, the state changed and ``snapshot_every_s`` passed.
+
+        The state is copied under the lock (about 0.1 ms); the file is written outside it, on the
+        training thread in real time (never on the answering path)."""
+        if self.snapshot_path is None or self.predictor.updates == self._snapshot_updates:
+            return
+        if not force and now_s - self._last_snapshot_s < self.service_params.snapshot_every_s:
+            return
+        with self._lock:
+            state = capture(self.predictor)
+        self._last_snapshot_s = now_s
+        try:
+            save_snapshot(self.snapshot_path, state)
+        except OSError as exc:
+            self.snapshot_write_errors += 1
+            log.warning("predictor: snapshot not written to %s: %s", self.snapshot_path, exc)
+            return
+        self._snapshot_updates = state["updates"]
+        self.snapshots_written += 1
 
     def _publish_stats(self, k: int, pred: Prediction) -> None:
         lag = k - self.last_trained_tick if self.last_trained_tick >= 0 else 0
@@ -202,27 +337,46 @@ class PredictorService:
             "applied_late": self.applied_late,
             "rejected_inputs": self.rejected_inputs,
             "unhealthy": self.unhealthy,
+            "relearns": self.relearns,
+            "updates": self.predictor.updates,
+            "pairs_dropped": self.pairs_dropped,
             "rejected_messages": self.decode.rejected,
+            "snapshot": {
+                "path": None if self.snapshot_path is None else str(self.snapshot_path),
+                "loaded": self.snapshot_loaded,
+                "load_error": self.snapshot_error,
+                "written": self.snapshots_written,
+                "write_errors": self.snapshot_write_errors,
+            },
+            "published": {p.key: p.count for p in (self._correction_pub, self._stats_pub)},
         }
 
     def close(self) -> None:
         if self._worker is not None:
-            self._pairs.put(None)
+            self._enqueue(None)  # type: ignore[arg-type]  # the worker's stop sign
             self._worker.join(timeout=2.0)
+        self._maybe_snapshot(time.monotonic(), force=True)
 
 
 def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
     parser.add_argument("--method", default="ldn3", help="ldn3, hist3 or hist7")
+    parser.add_argument("--snapshot", default=None, metavar="PATH",
+                        help="resume from this snapshot if it exists, and keep writing the learned "
+                        "state to it")
 
 
 def predictor(args: argparse.Namespace) -> int:
-    config = load_experiment_config(args.config, args.overrides)
+    config, own = load_with_service_sections(
+        ExperimentConfig, args.config, args.overrides, {"predictor_service": PredictorServiceParams},
+        defaults=[default_config_path()],
+    )
     topics = Topics(args.robot)
     stop = threading.Event()
     install_stop_signals(stop)
     serve(
-        lambda bus: PredictorService(bus, config, method=args.method, lockstep=args.lockstep, topics=topics),
+        lambda bus: PredictorService(bus, config, method=args.method, lockstep=args.lockstep, topics=topics,
+                                     params=own["predictor_service"], snapshot_path=args.snapshot),
         bus_config=bus_config_from_args(args),
         robot=args.robot,
         stop=stop,

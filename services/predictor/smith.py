@@ -20,15 +20,25 @@ first pose seen after ``reset``, i.e. the arm at rest) and divided by ``pose_sca
 (one value per LDN state index / per history age, or a single value); the targets by ``target_scale``.
 KRLST's back-to-prior forgetting pulls towards a zero-mean, unit-variance prior, so these scales should
 put every group and the target at order 1.
+
+Health: :meth:`LearnedSmithPredictor.diverged` says whether the model state stopped being finite
+(``KRLST.healthy()``) or a prediction is out of all proportion (a normalised mean beyond a bound: a
+model that learned garbage); :meth:`relearn` then empties the model only - the features, the pose
+reference and the buffered inputs stay, so learning restarts at once from the next pair - and counts it.
+:meth:`state_dict` / :meth:`load_state_dict` give the whole state (model, features, normalisation
+reference, buffers) for snapshots (``services/predictor/snapshot.py``); :meth:`restart_timeline` forgets
+only the tick bookkeeping, for a predictor resuming from a snapshot into a run whose ticks it never saw.
 """
 
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from common.config import to_dict
 from common.errors import ConfigError, InputError
 from services.predictor.features import FeatureBuilder, FeatureParams
 from services.predictor.krlst import KRLST, KRLSTParams
@@ -136,6 +146,7 @@ class LearnedSmithPredictor:
         self._buffer: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=self.delay_ticks + 1)
         self._last_tick: int | None = None
         self.updates = 0
+        self.relearns = 0
 
     # -- the three parts of a tick -------------------------------------------------------------------
 
@@ -183,6 +194,118 @@ class LearnedSmithPredictor:
         if pair is not None:
             self.learn(pair)
         return prediction
+
+    # -- health ----------------------------------------------------------------------------------------
+
+    def diverged(self, prediction: Prediction | None = None, *, max_abs_normalised: float = np.inf) -> bool:
+        """True if the model state is not finite, or ``prediction`` is not finite or has a normalised
+        mean |y_hat_i / N_y,i| above ``max_abs_normalised`` (the targets are order 1 by construction)."""
+        if not self.model.healthy():
+            return True
+        if prediction is None:
+            return False
+        c, v = prediction.correction, prediction.variance
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(v))):
+            return True
+        return bool(np.max(np.abs(c) / self._target_scale) > max_abs_normalised)
+
+    def relearn(self) -> None:
+        """Empty the model (KRLST.reset) and keep everything else; counted in ``relearns``."""
+        self.model.reset()
+        self.relearns += 1
+
+    def restart_timeline(self) -> None:
+        """Forget the buffered ticks and the last tick (the next tick may be any), keep the model, the
+        features and the pose reference: for resuming from a snapshot."""
+        self._buffer.clear()
+        self._last_tick = None
+
+    # -- snapshots -----------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """The whole state as plain data and numpy arrays (copies): params, model (``KRLST.state_dict``),
+        features and their centre, the pose reference, the buffered (tick, z, x), counters."""
+        return {
+            "params": to_dict(self.params),
+            "n_servos": self.n_servos,
+            "delay_ticks": self.delay_ticks,
+            "dt_s": self.dt_s,
+            "krlst": self.model.state_dict(),
+            "feature_center_rad": self.features.center_rad.copy(),
+            "features": self.features.features,
+            "x_ref": None if self._x_ref is None else self._x_ref.copy(),
+            "buffer_ticks": np.array([t for t, _z, _x in self._buffer], dtype=np.int64),
+            "buffer_z": np.array([z for _t, z, _x in self._buffer]).reshape(-1, self.input_dim),
+            "buffer_x": np.array([x for _t, _z, x in self._buffer]).reshape(-1, POSE_DIM),
+            "last_tick": self._last_tick,
+            "updates": self.updates,
+            "relearns": self.relearns,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`. A state of a differently configured predictor -> ConfigError;
+        missing keys, wrong shapes or non-finite values -> InputError; either way nothing changes."""
+        try:
+            for name in ("n_servos", "delay_ticks", "dt_s"):
+                if state[name] != getattr(self, name):
+                    raise ConfigError(f"snapshot {name} = {state[name]!r}, this predictor has "
+                                      f"{getattr(self, name)!r}")
+            mine = to_dict(self.params)
+            for section, value in mine.items():
+                if state["params"].get(section) != value:
+                    raise ConfigError(f"snapshot predictor.{section} = {state['params'].get(section)!r} "
+                                      f"differs from this predictor's {value!r}")
+            model = KRLST.from_state_dict(state["krlst"])
+            centre = _check_vec("feature_center_rad", state["feature_center_rad"], self.n_servos)
+            feats = _check_vec("features", state["features"], self.features.dim)
+            x_ref = None if state["x_ref"] is None else _check_vec("x_ref", state["x_ref"], POSE_DIM)
+            ticks = np.asarray(state["buffer_ticks"], dtype=np.int64).reshape(-1)
+            zs = _check_rows("buffer_z", state["buffer_z"], ticks.size, self.input_dim)
+            xs = _check_rows("buffer_x", state["buffer_x"], ticks.size, POSE_DIM)
+            last = state["last_tick"]
+            last_tick = None if last is None else int(last)
+            counters = int(state["updates"]), int(state["relearns"])
+        except (ConfigError, InputError):
+            raise
+        except (KeyError, TypeError, AttributeError, ValueError) as exc:
+            raise InputError(f"not a LearnedSmithPredictor state: {exc!r}") from exc
+        if model.n_outputs != POSE_DIM or (model.input_dim or self.input_dim) != self.input_dim:
+            raise InputError(f"snapshot model has {model.n_outputs} outputs and input_dim {model.input_dim}, "
+                             f"expected {POSE_DIM} and {self.input_dim}")
+        if ticks.size > self.delay_ticks + 1 or (ticks.size and last_tick is None):
+            raise InputError(f"snapshot buffer of {ticks.size} ticks does not fit delay {self.delay_ticks}")
+        # everything checked: now change the state
+        self.model = model
+        _set_feature_state(self.features, centre, feats)
+        self._x_ref = x_ref
+        self._buffer = deque(((int(t), z.copy(), x.copy()) for t, z, x in zip(ticks, zs, xs, strict=True)),
+                             maxlen=self.delay_ticks + 1)
+        self._last_tick = last_tick
+        self.updates, self.relearns = counters
+
+
+def _set_feature_state(builder: FeatureBuilder, centre_rad: np.ndarray, features: np.ndarray) -> None:
+    """Put a FeatureBuilder back into a saved state. Its state is exactly its feature vector (the LDN
+    states, or the centred history, servo-major), so (centre, features) determine it; FeatureBuilder has
+    no setter for it, hence the private attributes here."""
+    shaped = features.reshape(builder.n_servos, builder.size_per_servo)
+    builder.center_rad = centre_rad.copy()
+    if builder._bank is not None:
+        builder._bank.state = shaped
+    else:
+        builder._history = shaped.copy()
+    builder._features = features.copy()
+
+
+def _check_rows(name: str, value: Any, n_rows: int, n_cols: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.size == 0 and n_rows == 0:
+        return np.zeros((0, n_cols))
+    if arr.shape != (n_rows, n_cols):
+        raise InputError(f"{name} must have shape ({n_rows}, {n_cols}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} contains NaN or Inf")
+    return arr
 
 
 def _check_vec(name: str, value: np.ndarray, n: int) -> np.ndarray:

@@ -11,28 +11,90 @@ Clocks (DESIGN.md):
   publishes applied_k and then x_{k+1}. Deterministic, as fast as the machine allows.
 - real time: a 50 Hz tick clock. At t_{k+1} the arm steps with the newest command received; if that is
   not the command of tick k it was late or missed - counted (``late_commands``) and the older command
-  is held, which is what a servo bus does.
+  is held, which is what a servo bus does. The goals pass through the same
+  :class:`~services.servos.safety.ServoSafety` as the servos service (clamp, rate limit, command
+  watchdog, on the wall clock): with no fresh command for ``watchdog_s`` the servos hold
+  (``watchdog_hold``), after a further ``safe_after_s`` they approach the safe pose
+  (``watchdog_safe``), and the first fresh command takes over again (rate-limited from where they
+  are). ``ServoApplied`` carries the goal actually used. Lockstep has no watchdog (the arm waits for
+  each command by construction, and a lockstep run must equal the in-process loop bit for bit).
+
+Fault injection (real time, only with ``--fault-injection``): ``configure({"pose_paused": true})``
+through the config queryable (``bus.get(topics.config("sim"), payload=b'{"pose_paused": true}')``) stops
+the pose stream while the arm and its servos go on - a tracker that dropped out; ``false`` resumes it.
+Without the flag every write is refused (any service may query, so this must be asked for).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from common import messages as msg
 from common.bus import Bus
-from common.service import add_service_arguments, bus_config_from_args, install_stop_signals, serve
+from common.errors import ConfigError, InputError
+from common.service import (
+    CountingPublisher,
+    add_service_arguments,
+    bus_config_from_args,
+    install_stop_signals,
+    load_with_service_sections,
+    serve,
+)
 from common.topics import Topics
-from experiments.config import ExperimentConfig, load_experiment_config
-from services.sim.arm import Arm
+from experiments.config import ExperimentConfig, default_config_path
+from services.servos.safety import STATUS_WATCHDOG_HOLD, STATUS_WATCHDOG_SAFE, SafetyParams, ServoSafety
+from services.sim.arm import Arm, ArmParams
 
 log = logging.getLogger("softsmith.sim")
 
 RESEND_AFTER_S = 0.5
+_WATCHDOG = (STATUS_WATCHDOG_HOLD, STATUS_WATCHDOG_SAFE)
+
+
+@dataclass(frozen=True)
+class SimServiceParams:
+    """``[sim_service]``: the simulated servos' command watchdog (real time only; see the module doc).
+
+    ``watchdog_s``: silence before the servos hold; ``safe_after_s``: further silence before they move
+    to ``safe_pose_rad`` (every servo; unset: the run's start command ``arm.initial_command_rad``, where
+    the arm rests at the workspace centre; it must lie within the servo limits) at
+    ``safe_approach_rad_s``. Limits and rate limit are the arm's servo limits and rate.
+    """
+
+    watchdog_s: float = 0.1
+    safe_after_s: float = 1.0
+    safe_pose_rad: float | None = None
+    safe_approach_rad_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("watchdog_s", "safe_approach_rad_s"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ConfigError(f"sim_service.{name} must be positive and finite, got {value!r}")
+        if not (self.safe_after_s >= 0 and math.isfinite(self.safe_after_s)):
+            raise ConfigError(f"sim_service.safe_after_s must be >= 0 and finite, got {self.safe_after_s!r}")
+        if self.safe_pose_rad is not None and not math.isfinite(self.safe_pose_rad):
+            raise ConfigError(f"sim_service.safe_pose_rad must be finite, got {self.safe_pose_rad!r}")
+
+    def safety_params(self, arm: ArmParams, n_servos: int = 6) -> SafetyParams:
+        """The :class:`SafetyParams` of the simulated servos (limits and rate from the arm)."""
+        safe = arm.initial_command_rad if self.safe_pose_rad is None else self.safe_pose_rad
+        return SafetyParams(
+            lower_rad=(arm.servo_lower_rad,) * n_servos,
+            upper_rad=(arm.servo_upper_rad,) * n_servos,
+            max_rate_rad_s=arm.servo_rate_rad_per_s,
+            watchdog_s=self.watchdog_s,
+            safe_after_s=self.safe_after_s,
+            safe_pose_rad=(safe,) * n_servos,
+            safe_approach_rad_s=self.safe_approach_rad_s,
+        )
 
 
 class SimService:
@@ -48,8 +110,12 @@ class SimService:
         n_ticks: int,
         topics: Topics,
         shape_every: int = 5,
+        params: SimServiceParams | None = None,
+        fault_injection: bool = False,
     ) -> None:
         self.config = config
+        self.fault_injection = fault_injection
+        self.params = params if params is not None else SimServiceParams()
         self.lockstep = lockstep
         self.n_ticks = n_ticks
         self.shape_every = shape_every
@@ -66,13 +132,20 @@ class SimService:
         self.decode = msg.DecodeCounter()
         self._last_command: np.ndarray = self.arm.initial_command_rad
         self._last_command_tick = -1
+        self._fresh_command = False  # a command arrived since the last real-time tick
+        self.safety = ServoSafety(self.params.safety_params(config.arm), self.arm.initial_command_rad)
+        self.servo_status = self.safety.status
+        self.watchdog_trips = 0
+        self.last_trip_silence_s: float | None = None
+        self.pose_paused = False
+        self.poses_withheld = 0
         self._next_tick_s = 0.0
         self._last_publish_s = 0.0
         self.resent_poses = 0
-        self._pose_pub = bus.publisher(topics.pose)
-        self._applied_pub = bus.publisher(topics.servo_applied)
-        self._shape_pub = bus.publisher(topics.arm_shape)
-        self._run_pub = bus.publisher(topics.run_control)
+        self._pose_pub = CountingPublisher(bus.publisher(topics.pose))
+        self._applied_pub = CountingPublisher(bus.publisher(topics.servo_applied))
+        self._shape_pub = CountingPublisher(bus.publisher(topics.arm_shape))
+        self._run_pub = CountingPublisher(bus.publisher(topics.run_control))
         self._commands = bus.queue(topics.servo_command, 4096)
         self._control = bus.queue(topics.run_control, 64)
 
@@ -80,6 +153,8 @@ class SimService:
     def poll(self, now_s: float) -> bool:
         if not self.started:
             return self._wait_start(now_s)
+        for _key, payload in self._control.drain():  # keep draining: a full FIFO would stall the session
+            self.decode.decode(payload, msg.RunControl)  # a repeated start (the launcher resends it) is moot
         if self.done:  # the run is over; stay up (status queries) until stopped
             self._commands.drain()
             return False
@@ -97,12 +172,28 @@ class SimService:
         if now_s >= self._next_tick_s:
             if self._last_command_tick != self.k:
                 self.late_commands += 1
-            self._advance(self._last_command)
+            self._advance(self._guarded_goal(now_s))
             self._next_tick_s += self.dt_s
             return True
         return busy
 
+    def _guarded_goal(self, now_s: float) -> np.ndarray:
+        """g_k = ServoSafety.step(the command received since the last tick, or None; now): see the doc."""
+        command = self._last_command if self._fresh_command else None
+        self._fresh_command = False
+        silence_s = now_s - self.safety.last_fed_s
+        goal, status = self.safety.step(command, now_s)
+        tripped = status in _WATCHDOG and self.servo_status not in _WATCHDOG
+        if tripped:
+            self.watchdog_trips += 1
+            self.last_trip_silence_s = silence_s
+        if status != self.servo_status and (status in _WATCHDOG or self.servo_status in _WATCHDOG):
+            log.warning("sim: servos %s after %.3f s without a command", status, silence_s)
+        self.servo_status = status
+        return goal
+
     def _wait_start(self, now_s: float) -> bool:
+        self._commands.drain()  # nothing to command yet; a full FIFO would stall the session
         for _key, payload in self._control.drain():
             m = self.decode.decode(payload, msg.RunControl)
             if m is not None and m.command == "start":
@@ -112,6 +203,7 @@ class SimService:
                          self.n_ticks)
                 self._publish_pose()
                 self._next_tick_s = now_s + self.dt_s
+                self.safety.reset(self.arm.initial_command_rad, now_s)  # the watchdog counts from the start
                 return True
         return False
 
@@ -127,6 +219,7 @@ class SimService:
                 continue
             self._last_command = m.goal_rad
             self._last_command_tick = m.tick
+            self._fresh_command = True
         return got
 
     def _advance(self, command: np.ndarray) -> None:
@@ -145,7 +238,10 @@ class SimService:
     def _publish_pose(self) -> None:
         self._last_publish_s = time.monotonic()
         stamp = time.time_ns()
-        self._pose_pub.put(msg.encode(msg.Pose.from_vector(self.k, stamp, self.x)))
+        if self.pose_paused:
+            self.poses_withheld += 1  # fault injection: the tracker is out
+        else:
+            self._pose_pub.put(msg.encode(msg.Pose.from_vector(self.k, stamp, self.x)))
         if self.k % self.shape_every == 0:
             self._shape_pub.put(msg.encode(msg.ArmShape(self.k, stamp, self.arm.backbone_m())))
 
@@ -161,7 +257,28 @@ class SimService:
             "stale_commands": self.stale_commands,
             "resent_poses": self.resent_poses,
             "rejected_messages": self.decode.rejected,
+            "servo_status": self.servo_status,
+            "watchdog_trips": self.watchdog_trips,
+            "last_trip_silence_s": self.last_trip_silence_s,
+            "pose_paused": self.pose_paused,
+            "poses_withheld": self.poses_withheld,
+            "published": {p.key: p.count
+                          for p in (self._pose_pub, self._applied_pub, self._shape_pub, self._run_pub)},
         }
+
+    def configure(self, changes: dict[str, Any]) -> None:
+        """Runtime switches (fault injection): ``{"pose_paused": bool}``; anything else is an InputError."""
+        if not self.fault_injection:
+            raise InputError("sim: runtime settings need --fault-injection")
+        unknown = sorted(set(changes) - {"pose_paused"})
+        if unknown:
+            raise InputError(f"sim: unknown runtime setting(s) {', '.join(unknown)}; valid: pose_paused")
+        paused = changes.get("pose_paused", self.pose_paused)
+        if not isinstance(paused, bool):
+            raise InputError(f"sim: pose_paused must be true or false, got {paused!r}")
+        if paused != self.pose_paused:
+            log.warning("sim: pose stream %s (fault injection)", "paused" if paused else "resumed")
+        self.pose_paused = paused
 
     def close(self) -> None:
         pass
@@ -171,17 +288,24 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="run length (default protocol)")
+    parser.add_argument("--fault-injection", action="store_true",
+                        help="accept runtime fault switches (pose_paused) on the config queryable")
 
 
 def sim(args: argparse.Namespace) -> int:
-    config = load_experiment_config(args.config, args.overrides)
+    config, own = load_with_service_sections(
+        ExperimentConfig, args.config, args.overrides, {"sim_service": SimServiceParams},
+        defaults=[default_config_path()],
+    )
     duration_s = args.duration if args.duration is not None else config.protocol.duration_s
     n_ticks = int(round(duration_s / config.arm.dt_s))
     topics = Topics(args.robot)
     stop = __import__("threading").Event()
     install_stop_signals(stop)
     serve(
-        lambda bus: SimService(bus, config, seed=args.seed, lockstep=args.lockstep, n_ticks=n_ticks, topics=topics),
+        lambda bus: SimService(bus, config, seed=args.seed, lockstep=args.lockstep, n_ticks=n_ticks,
+                               topics=topics, params=own["sim_service"],
+                               fault_injection=getattr(args, "fault_injection", False)),
         bus_config=bus_config_from_args(args),
         robot=args.robot,
         stop=stop,
