@@ -251,7 +251,7 @@ class PredictorService:
         self.answered += 1
         if pair is not None:
             if self.lockstep:
-                self._learn(pair)
+                self._learn_or_count(pair)
                 self._maybe_snapshot(time.monotonic())
             else:
                 self._enqueue(pair)
@@ -284,16 +284,19 @@ class PredictorService:
                 self._relearn(f"after the update of tick {pair.tick}")
         self.last_trained_tick = pair.tick
 
+    def _learn_or_count(self, pair: TrainingPair) -> None:
+        try:
+            self._learn(pair)
+        except InputError as exc:  # a pair that does not fit is dropped and counted
+            self.rejected_inputs += 1
+            log.warning("predictor: training pair of tick %d rejected: %s", pair.tick, exc)
+
     def _train_forever(self) -> None:
         while True:
             pair = self._pairs.get()
             if pair is None:
                 return
-            try:
-                self._learn(pair)
-            except InputError as exc:  # a pair that does not fit is dropped and counted
-                self.rejected_inputs += 1
-                log.warning("predictor: training pair of tick %d rejected: %s", pair.tick, exc)
+            self._learn_or_count(pair)
             self._maybe_snapshot(time.monotonic())
 
     def _maybe_snapshot(self, now_s: float, *, force: bool = False) -> None:

@@ -1,0 +1,325 @@
+"""TLS between the services and access control on the router: who may command the servos.
+
+A secured deployment has one certificate authority (CA) and one certificate per process, whose common
+name (CN) is the service's name (``controller``, ``sim``, ``servos``, ...) and, for the router, the
+addresses clients connect to as subject alternative names. Every link is ``tls/HOST:PORT`` with mutual
+authentication (``enable_mtls``): the router admits only clients whose certificate the CA signed, and
+the clients check the router's. The router then applies Zenoh's access control, deny by default:
+
+- every service (a known CN) may subscribe, query, reply, declare liveliness tokens and receive data
+  under ``softsmith/<robot>/**``, and publish on the robot's streams (``Topics.streams()``) -
+- except ``servos/command``, which only ``controller`` may publish, and ``servos/applied``, which only
+  ``sim`` and ``servos`` may publish (:data:`PROTECTED_STREAMS`).
+
+So a process without a CA-signed certificate cannot even connect, and one with a certificate of another
+service (the viewer, say) cannot get a command to the servos. Access control runs in the router, so
+every service must be a client of it (softsmith's default); peers talking directly would bypass it.
+
+Zenoh 1.x configuration keys used (``transport/link/tls``): ``root_ca_certificate``;
+``listen_certificate`` / ``listen_private_key`` (router); ``connect_certificate`` /
+``connect_private_key`` (clients); ``enable_mtls`` (both sides); and the ``access_control`` block with
+``rules`` (id, permission, flows, messages, key_exprs), ``subjects`` (id, cert_common_names) and
+``policies`` (rules x subjects). Verified with real sessions in ``tests/test_security.py``.
+
+Certificates are made with the ``openssl`` command line (the Python ``cryptography`` package is not
+installed here): EC P-256 keys, SHA-256 signatures, X.509 v3 with the extensions rustls requires.
+
+    python -m common.security certs --out certs/ --robot sim0 --host 127.0.0.1 --host lab-router.local
+    python -m common.security router --listen tls/0.0.0.0:7447 --zenoh-config certs/router.json5
+
+``certs`` writes ``ca.pem`` (+ ``ca.key``, keep it off the lab machines), ``<name>.pem``/``<name>.key``
+and ``<name>.json5`` for every service; a service runs with ``SOFTSMITH_ZENOH_CONFIG_FILE=certs/<name>.json5``
+and ``SOFTSMITH_ZENOH_CONNECT=tls/ROUTER:7447``. See ``docs/lab-deployment.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from common.bus import BusConfig, check_endpoint, zenoh_config
+from common.errors import BusError, ConfigError, SoftsmithError
+from common.topics import SERVICES, Topics, check_name
+
+log = logging.getLogger("softsmith.security")
+
+#: certificate common names of the processes of a deployment (the launcher is a client too)
+SERVICE_NAMES = SERVICES
+ROUTER_NAME = "router"
+#: topic attribute -> the only services that may publish on it; every other stream is open to all services
+PROTECTED_STREAMS: Mapping[str, tuple[str, ...]] = {
+    "servo_command": ("controller",),
+    "servo_applied": ("sim", "servos"),
+}
+# Zenoh ACL message kinds that are not data publication (allowed on the robot's namespace to services)
+_CONTROL_MESSAGES = ("declare_subscriber", "declare_queryable", "query", "reply", "liveliness_token",
+                     "declare_liveliness_subscriber", "liveliness_query")
+DEFAULT_DAYS = 365
+DEFAULT_HOSTS = ("127.0.0.1", "localhost")
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """Paths of one party's PEM files: its certificate, its private key and the CA certificate."""
+
+    name: str
+    certificate: Path
+    private_key: Path
+    ca_certificate: Path
+
+
+# ---------------------------------------------------------------------------------------------------
+# certificates (openssl)
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    exe = shutil.which("openssl")
+    if exe is None:
+        raise ConfigError("the openssl command is needed to make certificates (apt-get install openssl)")
+    proc = subprocess.run([exe, *args], cwd=cwd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise ConfigError(f"openssl {args[0]} failed: {proc.stderr.strip()[-500:]}")
+
+
+def _private(path: Path) -> None:
+    os.chmod(path, 0o600)
+
+
+def make_ca(directory: str | Path, *, common_name: str = "softsmith-ca",
+            days: int = DEFAULT_DAYS) -> Credentials:
+    """A self-signed CA in ``directory``: ``ca.pem`` and ``ca.key`` (mode 0600)."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-sha256", "-nodes",
+             "-keyout", "ca.key", "-out", "ca.pem", "-days", str(int(days)), "-subj", f"/CN={common_name}",
+             "-addext", "basicConstraints=critical,CA:TRUE",
+             "-addext", "keyUsage=critical,keyCertSign,cRLSign",
+             cwd=d)
+    _private(d / "ca.key")
+    return Credentials("ca", d / "ca.pem", d / "ca.key", d / "ca.pem")
+
+
+def issue(ca: Credentials, name: str, *, hosts: Iterable[str] = DEFAULT_HOSTS, days: int = DEFAULT_DAYS,
+          directory: str | Path | None = None) -> Credentials:
+    """Key and certificate ``<name>.key``/``<name>.pem`` signed by ``ca``, CN = ``name``.
+
+    ``hosts`` become subject alternative names (IP or DNS): the router's certificate must carry the
+    address clients connect to (``tls/HOST:PORT``); a client's only identifies it (its CN is what the
+    access control matches). Usable as TLS server and client certificate.
+    """
+    check_name(name, "certificate name")
+    d = Path(directory) if directory is not None else ca.certificate.parent
+    d.mkdir(parents=True, exist_ok=True)
+    sans = ",".join(_san(h) for h in hosts)
+    ext = d / f"{name}.ext"
+    lines = ["basicConstraints=critical,CA:FALSE", "keyUsage=critical,digitalSignature",
+             "extendedKeyUsage=serverAuth,clientAuth"]
+    if sans:
+        lines.append(f"subjectAltName={sans}")
+    ext.write_text("\n".join(lines) + "\n")
+    try:
+        _openssl("req", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+                 "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}", cwd=d)
+        _private(d / f"{name}.key")
+        _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", str(ca.certificate),
+                 "-CAkey", str(ca.private_key), "-CAcreateserial", "-sha256", "-days", str(int(days)),
+                 "-extfile", ext.name, "-out", f"{name}.pem", cwd=d)
+    finally:
+        ext.unlink(missing_ok=True)
+        (d / f"{name}.csr").unlink(missing_ok=True)
+    return Credentials(name, d / f"{name}.pem", d / f"{name}.key", ca.certificate)
+
+
+def _san(host: str) -> str:
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return f"DNS:{host}"
+    return f"IP:{host}"
+
+
+# ---------------------------------------------------------------------------------------------------
+# Zenoh configuration
+
+
+def access_control(robot: str, *, services: Sequence[str] = SERVICE_NAMES,
+                   protected: Mapping[str, Sequence[str]] = PROTECTED_STREAMS) -> dict[str, Any]:
+    """The router's ``access_control`` block for ``robot`` (deny by default; see the module docstring)."""
+    topics = Topics(robot)
+    streams = topics.streams()
+    unknown = sorted(set(protected) - set(streams))
+    if unknown:
+        raise ConfigError(f"protected streams {unknown} are not topics; valid: {', '.join(sorted(streams))}")
+    for names in protected.values():
+        for n in names:
+            if n not in services:
+                raise ConfigError(f"{n!r} may publish a protected stream but is not among the services "
+                                  f"{services}")
+    namespace = f"{topics.prefix}/**"
+    rules: list[dict[str, Any]] = [
+        {"id": "namespace", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": list(_CONTROL_MESSAGES), "key_exprs": [namespace]},
+        {"id": "receive", "permission": "allow", "flows": ["egress"], "messages": ["put"],
+         "key_exprs": [namespace]},
+        {"id": "publish-open", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+         "key_exprs": sorted(key for attr, key in streams.items() if attr not in protected)},
+    ]
+    subjects: list[dict[str, Any]] = [{"id": "services", "cert_common_names": list(services)}]
+    policies: list[dict[str, Any]] = [
+        {"rules": ["namespace", "receive", "publish-open"], "subjects": ["services"]},
+    ]
+    for attr, names in sorted(protected.items()):
+        rule, subject = f"publish-{attr}", f"may-publish-{attr}"
+        rules.append({"id": rule, "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+                      "key_exprs": [streams[attr]]})
+        subjects.append({"id": subject, "cert_common_names": list(names)})
+        policies.append({"rules": [rule], "subjects": [subject]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def router_config(router: Credentials, acl: Mapping[str, Any]) -> dict[str, Any]:
+    """The router's Zenoh config entries over softsmith's (listen side TLS, mutual auth, the ACL)."""
+    return {
+        "transport": {"link": {"tls": {
+            "root_ca_certificate": str(router.ca_certificate),
+            "listen_certificate": str(router.certificate),
+            "listen_private_key": str(router.private_key),
+            "enable_mtls": True,
+        }}},
+        "access_control": dict(acl),
+    }
+
+
+def client_config(client: Credentials) -> dict[str, Any]:
+    """A client's Zenoh config entries (connect side TLS with its certificate: mutual auth)."""
+    return {
+        "transport": {"link": {"tls": {
+            "root_ca_certificate": str(client.ca_certificate),
+            "connect_certificate": str(client.certificate),
+            "connect_private_key": str(client.private_key),
+            "enable_mtls": True,
+        }}},
+    }
+
+
+def write_config(path: str | Path, config: Mapping[str, Any]) -> Path:
+    """Write a Zenoh config file (JSON, which is JSON5) for ``BusConfig.zenoh_config_file``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(config, indent=2) + "\n")
+    return path
+
+
+def secure_bus_config(config_file: str | Path, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
+                      mode: str = "client", connect_timeout_ms: int = 5000) -> BusConfig:
+    """A BusConfig on ``tls/`` endpoints with its Zenoh config file; ConfigError for a tcp endpoint."""
+    for e in (*connect, *listen):
+        if not check_endpoint(e, listen=e in listen).startswith("tls/"):
+            raise ConfigError(f"endpoint {e!r}: a secured deployment uses tls/HOST:PORT endpoints only")
+    return BusConfig(mode=mode, connect=tuple(connect), listen=tuple(listen),
+                     connect_timeout_ms=connect_timeout_ms, zenoh_config_file=str(config_file))
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """What :func:`make_deployment` wrote: the CA, each party's credentials and Zenoh config file."""
+
+    directory: Path
+    robot: str
+    ca: Credentials
+    credentials: Mapping[str, Credentials]
+    config_files: Mapping[str, Path]
+
+    def env(self, name: str, endpoint: str) -> dict[str, str]:
+        """The environment a service ``name`` runs with to reach the router at ``endpoint``."""
+        return {"SOFTSMITH_ZENOH_CONFIG_FILE": str(self.config_files[name]),
+                "SOFTSMITH_ZENOH_CONNECT": endpoint, "SOFTSMITH_ZENOH_MODE": "client"}
+
+
+def make_deployment(directory: str | Path, robot: str = "sim0", *, hosts: Iterable[str] = DEFAULT_HOSTS,
+                    services: Sequence[str] = SERVICE_NAMES, days: int = DEFAULT_DAYS) -> Deployment:
+    """CA, router and service certificates, the router's config (TLS + ACL) and one client config per
+    service, all in ``directory``. ``hosts``: the router's addresses (names or IPs) clients connect to."""
+    d = Path(directory)
+    hosts = tuple(hosts)
+    ca = make_ca(d, days=days)
+    creds = {ROUTER_NAME: issue(ca, ROUTER_NAME, hosts=hosts, days=days)}
+    acl = access_control(robot, services=services)
+    files = {ROUTER_NAME: write_config(d / f"{ROUTER_NAME}.json5", router_config(creds[ROUTER_NAME], acl))}
+    for name in services:
+        creds[name] = issue(ca, name, hosts=(), days=days)
+        files[name] = write_config(d / f"{name}.json5", client_config(creds[name]))
+    return Deployment(d, robot, ca, creds, files)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the secured router
+
+
+def run_secure_router(listen: Sequence[str], config_file: str | Path, stop: threading.Event, *,
+                      ready: threading.Event | None = None) -> None:
+    """Like :func:`common.router.run_router`, with the TLS + ACL config file; closes when ``stop`` is set."""
+    config = BusConfig(mode="router", connect=(), listen=tuple(listen), zenoh_config_file=str(config_file))
+    try:
+        session = zenoh.open(zenoh_config(config))
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot open the secured router on {list(listen)}: {exc}") from exc
+    try:
+        log.info("secured router %s listening on %s", session.zid(), ", ".join(listen))
+        if ready is not None:
+            ready.set()
+        stop.wait()
+    finally:
+        session.close()
+        log.info("router closed")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m common.security", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    certs = sub.add_parser("certs", help="make a CA, certificates and Zenoh config files for a deployment")
+    certs.add_argument("--out", required=True, metavar="DIR")
+    certs.add_argument("--robot", default="sim0")
+    certs.add_argument("--host", action="append", default=None, metavar="HOST",
+                       help="an address clients use to reach the router (repeatable; "
+                       "default 127.0.0.1 and localhost)")
+    certs.add_argument("--days", type=int, default=DEFAULT_DAYS)
+    router = sub.add_parser("router", help="a Zenoh router with TLS and the access control of a config file")
+    router.add_argument("--listen", action="append", required=True, metavar="tls/HOST:PORT")
+    router.add_argument("--zenoh-config", required=True, metavar="FILE.json5")
+    parser.add_argument("--log-level", default="INFO")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        if args.command == "certs":
+            dep = make_deployment(args.out, args.robot, hosts=args.host or DEFAULT_HOSTS, days=args.days)
+            print(json.dumps({name: str(path) for name, path in dep.config_files.items()}, indent=2))
+            return 0
+        stop = threading.Event()
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        run_secure_router(args.listen, args.zenoh_config, stop)
+    except SoftsmithError as exc:
+        log.error("%s", exc)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

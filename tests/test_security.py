@@ -1,0 +1,287 @@
+"""TLS and access control with real Zenoh sessions on loopback (one process: a secured router thread and
+client sessions with their own certificates).
+
+What must hold: only a CA-signed certificate connects at all; then only ``controller`` gets a command
+to the servos and only ``sim``/``servos`` an applied goal, while every service may publish the open
+streams. "Not delivered" is shown without sleeping: the sender's denied puts are followed, on the same
+session and priority, by a put on an open stream; once that marker arrives, anything sent before it
+would have arrived first (links are FIFO), so its absence means it was dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import messages as msg
+from common.bus import BusConfig, ZenohBus, check_endpoint, zenoh_config
+from common.errors import BusError, ConfigError
+from common.security import (
+    PROTECTED_STREAMS,
+    SERVICE_NAMES,
+    access_control,
+    client_config,
+    issue,
+    make_ca,
+    make_deployment,
+    run_secure_router,
+    secure_bus_config,
+    write_config,
+)
+from common.topics import Topics
+from experiments.launcher import free_port
+
+ROBOT = "sec0"
+T = Topics(ROBOT)
+DEADLINE_S = 10.0
+
+
+@pytest.fixture(scope="module")
+def deployment(tmp_path_factory):
+    d = tmp_path_factory.mktemp("certs")
+    dep = make_deployment(d, ROBOT)
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    stop, ready = threading.Event(), threading.Event()
+    router = threading.Thread(target=run_secure_router, args=([endpoint], dep.config_files["router"], stop),
+                              kwargs={"ready": ready}, daemon=True)
+    router.start()
+    assert ready.wait(DEADLINE_S)
+    yield dep, endpoint
+    stop.set()
+    router.join(DEADLINE_S)
+
+
+def session(dep, endpoint: str, name: str) -> ZenohBus:
+    return ZenohBus(secure_bus_config(dep.config_files[name], connect=[endpoint]))
+
+
+def cmd(tick: int) -> bytes:
+    return msg.encode(msg.ServoCommand(tick, 0, [1.0] * 6))
+
+
+def test_certificates_are_signed_by_the_ca_with_the_service_names(deployment):
+    dep, _ = deployment
+    assert set(dep.credentials) == {"router", *SERVICE_NAMES}
+    for name, c in dep.credentials.items():
+        out = subprocess.run(["openssl", "verify", "-CAfile", str(dep.ca.certificate), str(c.certificate)],
+                             capture_output=True, text=True, check=False)
+        assert out.returncode == 0 and out.stdout.strip().endswith("OK"), out
+        subject = subprocess.run(["openssl", "x509", "-noout", "-subject", "-in", str(c.certificate)],
+                                 capture_output=True, text=True, check=True).stdout
+        assert subject.strip() == f"subject=CN = {name}"
+        assert c.private_key.stat().st_mode & 0o077 == 0  # keys are private to their owner
+    router_pem = str(dep.credentials["router"].certificate)
+    router_text = subprocess.run(["openssl", "x509", "-noout", "-text", "-in", router_pem],
+                                 capture_output=True, text=True, check=True).stdout
+    assert "IP Address:127.0.0.1" in router_text and "DNS:localhost" in router_text
+
+
+def test_zenoh_reads_the_written_configs(deployment):
+    dep, endpoint = deployment
+    conf = zenoh_config(secure_bus_config(dep.config_files["controller"], connect=[endpoint]))
+    assert json.loads(conf.get_json("transport/link/tls/connect_certificate")) == str(
+        dep.credentials["controller"].certificate)
+    assert json.loads(conf.get_json("connect/endpoints")) == [endpoint]
+    router = zenoh_config(BusConfig(mode="router", connect=(), listen=(endpoint,),
+                                    zenoh_config_file=str(dep.config_files["router"])))
+    acl = json.loads(router.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+
+
+def test_only_the_controller_gets_a_command_to_the_servos(deployment):
+    dep, endpoint = deployment
+    with session(dep, endpoint, "sim") as sim, session(dep, endpoint, "controller") as ctl, \
+            session(dep, endpoint, "viz") as viz:
+        commands = sim.queue(T.servo_command, 1000)
+        marker = sim.queue(T.controller_state, 1000)
+        state = msg.encode(msg.ControllerState(0, 0, [0.0] * 6, [0.0] * 6, [0.0] * 6, "fresh"))
+        pubs = {name: (bus.publisher(T.servo_command), bus.publisher(T.controller_state))
+                for name, bus in (("controller", ctl), ("viz", viz))}
+        # routes settle: wait until a marker from each sender has come through
+        for name in pubs:
+            got = []
+            for _ in range(200):
+                pubs[name][1].put(state)
+                got = marker.wait(0.05)
+                if got:
+                    break
+            assert got, f"{name}'s open-stream put never arrived"
+        marker.drain()
+        commands.drain()
+        for k in range(20):
+            pubs["viz"][0].put(cmd(1000 + k))  # an authenticated service, but not the controller
+            pubs["controller"][0].put(cmd(k))
+        for name in pubs:
+            pubs[name][1].put(state)
+        got_markers = []
+        while len(got_markers) < 2:
+            items = marker.wait(DEADLINE_S)
+            assert items, "markers lost"
+            got_markers += items
+        ticks = [msg.decode(p, msg.ServoCommand).tick for _k, p in commands.drain()]
+        assert ticks == list(range(20))  # every command of the controller, none of the viewer's
+
+
+def test_only_the_sim_and_servos_publish_applied_goals(deployment):
+    dep, endpoint = deployment
+    with session(dep, endpoint, "predictor") as pred, session(dep, endpoint, "sim") as sim, \
+            session(dep, endpoint, "controller") as ctl:
+        applied = pred.queue(T.servo_applied, 1000)
+        marker = pred.queue(T.pose, 1000)
+        pose = msg.encode(msg.Pose.from_vector(0, 0, [0.0] * 6))
+        senders = {"sim": sim, "controller": ctl}
+        pubs = {n: (b.publisher(T.servo_applied), b.publisher(T.pose)) for n, b in senders.items()}
+        for n in pubs:
+            for _ in range(200):
+                pubs[n][1].put(pose)
+                if marker.wait(0.05):
+                    break
+            else:
+                raise AssertionError(f"{n}'s pose never arrived")
+        marker.drain()
+        goal = msg.encode(msg.ServoApplied(7, 0, [2.0] * 6))
+        pubs["controller"][0].put(goal)
+        pubs["sim"][0].put(goal)
+        for n in pubs:
+            pubs[n][1].put(pose)
+        got = []
+        while len(got) < 2:
+            items = marker.wait(DEADLINE_S)
+            assert items
+            got += items
+        assert len(applied.drain()) == 1  # the sim's, not the controller's
+
+
+def test_no_or_foreign_certificate_cannot_connect(deployment, tmp_path):
+    dep, endpoint = deployment
+    # no client certificate: the router requires one (mutual TLS)
+    ca_only = {"transport": {"link": {"tls": {"root_ca_certificate": str(dep.ca.certificate)}}}}
+    anonymous = write_config(tmp_path / "anon.json5", ca_only)
+    with pytest.raises(BusError, match="cannot open"):
+        ZenohBus(secure_bus_config(anonymous, connect=[endpoint], connect_timeout_ms=0))
+    # a certificate named "controller", but from another CA
+    rogue_ca = make_ca(tmp_path / "rogue", common_name="rogue-ca")
+    rogue = issue(rogue_ca, "controller", hosts=())
+    rogue_file = write_config(tmp_path / "rogue.json5", client_config(rogue))
+    with pytest.raises(BusError, match="cannot open"):
+        ZenohBus(secure_bus_config(rogue_file, connect=[endpoint], connect_timeout_ms=0))
+    # plain tcp to the TLS port
+    with pytest.raises(BusError, match="cannot open"):
+        ZenohBus(BusConfig(connect=(endpoint.replace("tls/", "tcp/"),), connect_timeout_ms=0))
+
+
+def test_a_known_ca_but_unknown_name_may_do_nothing(deployment):
+    """Default deny: a certificate the CA signed for a name the ACL does not know can neither publish
+    nor receive. (Across sessions there is no ordering, so this is shown by volume: the stranger puts
+    all along while 50 of the controller's markers go through to the sim.)"""
+    dep, endpoint = deployment
+    stranger = issue(dep.ca, "stranger", hosts=(), directory=dep.directory / "extra")
+    path = write_config(dep.directory / "extra" / "stranger.json5", client_config(stranger))
+    with session(dep, endpoint, "sim") as sim, session(dep, endpoint, "controller") as ctl, \
+            ZenohBus(secure_bus_config(path, connect=[endpoint])) as s:
+        marker = sim.queue(T.controller_state, 1000)
+        poses = sim.queue(T.pose, 1000)
+        overheard = s.queue(T.controller_state, 1000)
+        state = msg.encode(msg.ControllerState(0, 0, [0.0] * 6, [0.0] * 6, [0.0] * 6, "fresh"))
+        pose_pub, open_pub = s.publisher(T.pose), ctl.publisher(T.controller_state)
+        received = 0
+        for _ in range(2000):
+            pose_pub.put(msg.encode(msg.Pose.from_vector(0, 0, [0.0] * 6)))
+            open_pub.put(state)
+            received += len(marker.wait(0.01))
+            if received >= 50:
+                break
+        assert received >= 50
+        assert poses.drain() == [] and overheard.drain() == []
+
+
+def test_acl_and_endpoint_checks():
+    acl = access_control(ROBOT)
+    by_id = {r["id"]: r for r in acl["rules"]}
+    assert by_id["publish-servo_command"]["key_exprs"] == [T.servo_command]
+    assert T.servo_command not in by_id["publish-open"]["key_exprs"]
+    open_keys = by_id["publish-open"]["key_exprs"]
+    assert T.servo_applied not in open_keys and T.pose in open_keys
+    subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    assert subjects["may-publish-servo_command"] == list(PROTECTED_STREAMS["servo_command"]) == ["controller"]
+    with pytest.raises(ConfigError, match="not topics"):
+        access_control(ROBOT, protected={"servo_cmd": ("controller",)})
+    with pytest.raises(ConfigError, match="not among the services"):
+        access_control(ROBOT, services=("sim",))
+    assert check_endpoint("tls/127.0.0.1:7447", listen=False) == "tls/127.0.0.1:7447"
+    for bad in ("tls/127.0.0.1", "tls/127.0.0.1:0", "quic/127.0.0.1:7447", "tls/0.0.0.0:7447"):
+        with pytest.raises(ConfigError):
+            BusConfig(connect=(bad,), zenoh_config_file="x.json5")
+    with pytest.raises(ConfigError, match="zenoh_config_file"):
+        BusConfig(connect=("tls/127.0.0.1:7447",))
+    with pytest.raises(ConfigError, match="tls/HOST:PORT endpoints only"):
+        secure_bus_config("x.json5", connect=["tcp/127.0.0.1:7447"])
+    with pytest.raises(ConfigError, match="zenoh_config_file"):
+        zenoh_config(BusConfig(zenoh_config_file=str(Path("/nonexistent/x.json5"))))
+
+
+@pytest.mark.slow
+def test_a_secured_stack_runs_in_subprocesses_and_ignores_an_intruder(tmp_path):
+    """sim + predictor + controller as processes over TLS through the secured router, lockstep, 2 s; a
+    'viz' session floods servos/command meanwhile. Every applied goal must be the controller's command
+    of that tick (the intruder's goal, the lower limit everywhere, never gets through)."""
+    from experiments.config import load_experiment_config
+    from experiments.launcher import Stack, wait_port
+
+    robot = "secstack"
+    topics = Topics(robot)
+    dep = make_deployment(tmp_path / "certs", robot)
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    stack = Stack(tmp_path, port, robot)
+    n_ticks = 100
+    try:
+        router_file = str(dep.config_files["router"])
+        stack.start("router", ["router", "--listen", endpoint, "--zenoh-config", router_file],
+                    module="common.security")
+        assert wait_port(port, 20.0)
+        common = ["--robot", robot, "--lockstep"]
+        for name, args in (("sim", ["sim", *common, "--duration", str(n_ticks * 0.02)]),
+                           ("predictor", ["predictor", *common, "--method", "ldn3"]),
+                           ("controller", ["controller", *common, "--gain", "high"])):
+            stack.start(name, args, env=dep.env(name, endpoint))
+        with session(dep, endpoint, "launcher") as bus, session(dep, endpoint, "viz") as intruder:
+            commands = bus.queue(topics.servo_command, 10_000)
+            applied = bus.queue(topics.servo_applied, 10_000)
+            keys = [topics.alive(n) for n in ("sim", "predictor", "controller")]
+            deadline = time.monotonic() + 120
+            while not bus.wait_alive(keys, 1.0):
+                stack.check_alive()
+                assert time.monotonic() < deadline
+            start = bus.publisher(topics.run_control)
+            evil = intruder.publisher(topics.servo_command, express=True)
+            arm = load_experiment_config([], []).arm
+            lower, upper = arm.servo_lower_rad, arm.servo_upper_rad
+            status: dict = {}
+            deadline = time.monotonic() + 60
+            while not status.get("done"):
+                assert time.monotonic() < deadline, status
+                start.put(msg.encode(msg.RunControl(0, time.time_ns(), "start", "sec")))
+                for k in range(status.get("tick", 0), status.get("tick", 0) + 5):
+                    evil.put(msg.encode(msg.ServoCommand(k, 0, [lower] * 6)))
+                raw = bus.get(topics.config("sim"), timeout_s=2.0)
+                status = json.loads(raw) if raw else {}
+            ctl = json.loads(bus.get(topics.config("controller"), timeout_s=2.0))
+            sent = {m.tick: m.goal_rad
+                    for m in (msg.decode(p, msg.ServoCommand) for _k, p in commands.drain())}
+            got = {m.tick: m.goal_rad
+                   for m in (msg.decode(p, msg.ServoApplied) for _k, p in applied.drain())}
+    finally:
+        stack.stop()
+    assert status["tick"] == n_ticks and ctl["modes"]["fresh"] == n_ticks  # predictor and controller over TLS
+    assert sorted(got) == list(range(n_ticks))
+    for k, goal in got.items():
+        assert np.array_equal(goal, np.clip(sent[k], lower, upper)), k
+        assert not np.all(goal == lower)

@@ -1,0 +1,123 @@
+"""Soak: ``softsmith up`` for 10 minutes of real time (router, sim, predictor, controller, recorder, viz).
+
+Checks that the recorder lost no message - per key, what each service says it published (its
+``published`` status counters, queried by the launcher after the run) equals what the recorder wrote -
+and that no service's memory grows: the resident set (``VmRSS`` in ``/proc/<pid>/status``) sampled every
+10 s, from one minute into the run (imports, compiled kernels, first allocations done) to the end.
+``SOFTSMITH_SOAK_S`` shortens the run for a try-out; the figures are printed (``-s``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DURATION_S = float(os.environ.get("SOFTSMITH_SOAK_S", "600"))
+WARM_S = min(60.0, DURATION_S / 3)  # RSS baseline: this far into the run
+SAMPLE_S = 10.0
+MAX_GROWTH_MB = 5.0
+NAMES = ("router", "sim", "predictor", "controller", "recorder", "viz")
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    for line in text.splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return None
+
+
+def children_by_name(pid: int) -> dict[str, int]:
+    """The launcher's service processes (parent ``pid``), named by their subcommand
+    (``python -m common.cli NAME ...``), from /proc."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            argv = (entry / "cmdline").read_bytes().decode(errors="replace").split("\0")
+        except OSError:  # gone meanwhile
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])  # the field after the state, past the command name
+        if ppid == pid and len(argv) > 3 and argv[1:3] == ["-m", "common.cli"] and argv[3] in NAMES:
+            out[argv[3]] = int(entry.name)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(DURATION_S + 600)
+def test_soak_records_everything_and_memory_stays_flat(tmp_path):
+    cmd = [sys.executable, "-m", "common.cli", "up", "--method", "ldn3", "--gain", "high", "--seed", "5",
+           "--duration", str(DURATION_S), "--out", str(tmp_path), "--json"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SOFTSMITH_ZENOH")}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    samples: dict[str, list[tuple[float, float]]] = {n: [] for n in NAMES}
+    try:
+        pids: dict[str, int] = {}
+        deadline = time.monotonic() + 180
+        while len(pids) < len(NAMES):  # every service started (the run starts when all are alive)
+            assert proc.poll() is None, proc.stderr.read()[-3000:]
+            assert time.monotonic() < deadline, f"services not started: {sorted(set(NAMES) - set(pids))}"
+            pids = children_by_name(proc.pid)
+            time.sleep(0.2)
+        t0 = time.monotonic()
+        while proc.poll() is None:
+            now = time.monotonic() - t0
+            for name, pid in pids.items():
+                mb = rss_mb(pid)
+                if mb is not None:
+                    samples[name].append((now, mb))
+            try:
+                proc.wait(SAMPLE_S)
+            except subprocess.TimeoutExpired:
+                pass
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr[-3000:]
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    services = json.loads((Path(summary["run_dir"]) / "services.json").read_text())
+    status = {s["name"]: s["status"] for s in services}
+
+    # no message lost: per key, published (by its one publisher) == recorded
+    recorded = status["recorder"]["per_key"]
+    published: dict[str, int] = {}
+    for name in ("sim", "predictor", "controller"):
+        for key, n in status[name]["published"].items():
+            published[key] = published.get(key, 0) + n
+    run_key = next(k for k in published if k.endswith("/launcher/run"))
+    lost = {k: n - recorded.get(k, 0) for k, n in published.items()
+            if k != run_key and n != recorded.get(k, 0)}
+    assert recorded.get(run_key, 0) >= published[run_key]  # the sim's stop, plus the launcher's start(s)
+    assert status["recorder"]["dropped"] == 0
+    ticks = summary["realtime"]["ticks"]
+
+    # memory: growth from the warm baseline to the end, and the trend (least squares) over that span
+    report, grown = [], {}
+    for name, points in samples.items():
+        warm = [(t, mb) for t, mb in points if t >= WARM_S]
+        assert len(warm) >= 2, f"{name}: too few RSS samples"
+        t, mb = np.array(warm).T
+        slope = float(np.polyfit(t, mb, 1)[0]) * 60.0
+        growth = float(mb[-1] - mb[0])
+        grown[name] = growth
+        report.append(f"{name} {mb[0]:.1f} -> {mb[-1]:.1f} MB ({growth:+.2f} MB, {slope:+.3f} MB/min)")
+    print(f"\nsoak {DURATION_S:.0f} s: {ticks} ticks, {sum(published.values())} messages published, "
+          f"{sum(recorded.values())} recorded; late commands {summary['realtime']['late_commands']}, "
+          f"modes {summary['realtime']['correction_modes']}\nRSS from {WARM_S:.0f} s to the end: "
+          + "; ".join(report))
+    assert lost == {}, f"messages published but not recorded: {lost}"
+    assert ticks == int(round(DURATION_S / 0.02))
+    assert all(g <= MAX_GROWTH_MB for g in grown.values()), grown
