@@ -12,9 +12,10 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-# The main job: the whole distributed stack (router + services over Zenoh on 127.0.0.1) on the simulated
-# arm, 60 s of the paper's protocol in real time with the learned predictor (LDN-3) at high gain, the
-# Rerun recording and the MCAP in runs/<id>/, and the baseline of the same seed (in process) beside it.
+# The main job: the whole distributed stack (router + services over Zenoh on 127.0.0.1; the simulated arm
+# behind virtual tracker and servo devices driven by the real drivers), 60 s of the paper's protocol in
+# real time with the learned predictor (LDN-3) at high gain, the Rerun recording and the MCAP in
+# runs/<id>/, and the baseline of the same seed (in process) beside it.
 run: $(STAMP)
 	$(BIN)/softsmith up --method ldn3 --gain high --compare-baseline
 

@@ -180,9 +180,10 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--compare-baseline", action="store_true",
                         help="also run the baseline of the same config and seed in process and print both")
-    parser.add_argument("--devices", choices=DEVICE_MODES, default="bus",
-                        help="bus: the sim publishes poses itself; pty: the sim behind a virtual Aurora and "
-                        "Dynamixel bus, with the tracker and servos services on them (real time)")
+    parser.add_argument("--devices", choices=DEVICE_MODES, default=None,
+                        help="pty (the default in real time: the deployment shape): the sim behind a virtual "
+                        "Aurora and Dynamixel bus, with the tracker and servos services on them; bus (the default "
+                        "with --lockstep): the sim publishes poses and takes commands on the bus itself")
     parser.add_argument("--devices-config", action="append", default=None, metavar="FILE",
                         help="--devices pty: TOML file(s) with the [servos] and [tracker] tables "
                         "(default config/emulated.toml)")
@@ -192,7 +193,9 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
 def up(args: argparse.Namespace) -> int:
     check_choice("method", args.method, METHOD_CHOICES)
     check_choice("gain", args.gain, GAIN_CHOICES)
-    pty = getattr(args, "devices", "bus") == "pty"
+    # the deployment shape (real drivers on emulated devices) by default; lockstep needs the sim on the bus
+    devices = getattr(args, "devices", None) or ("bus" if args.lockstep else "pty")
+    pty = devices == "pty"
     if pty and args.lockstep:
         raise ConfigError("--devices pty runs in real time only: the virtual devices have no lockstep clock")
     overrides, device_overrides = _split_device_overrides(_overrides(args))
