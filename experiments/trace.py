@@ -15,6 +15,7 @@ Row k is tick k (t_k = k dt). Columns (all SI; poses are [position m (3), rotati
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -87,7 +88,7 @@ class Trace:
                 meta = json.loads(str(data["meta"]))
         except FileNotFoundError as exc:
             raise RecordingError(f"trace not found: {path}") from exc
-        except (OSError, ValueError, EOFError) as exc:  # zip errors are ValueError/OSError subclasses
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # a truncated or foreign file
             if isinstance(exc, RecordingError):
                 raise
             raise RecordingError(f"{path}: unreadable trace ({exc})") from exc

@@ -108,7 +108,7 @@ def perturbed(
 
 
 def _per_group(values: tuple[float, ...]) -> tuple[float, ...]:
-    """Position and rotation components share one factor each: expand to 6 values first."""
+    """A 1-or-6-valued scale as 6 values, so that every component gets its own random factor."""
     v = np.broadcast_to(np.asarray(values, float), (6,))
     return tuple(v)
 
