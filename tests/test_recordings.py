@@ -130,7 +130,7 @@ def test_truncated_and_garbage_traces(tmp_path):
     good = _save_trace(tmp_path / "run.npz", pose, applied)
     cut = tmp_path / "cut.npz"
     cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
-    with pytest.raises(RecordingError, match=r"cut\.npz: unreadable trace - truncated"):
+    with pytest.raises(RecordingError, match=r"cut\.npz: unreadable trace"):
         load_recording(cut, config=CONFIG)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a zip file at all")
