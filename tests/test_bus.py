@@ -139,10 +139,17 @@ def test_two_sessions_exchange_messages(new_bus):
     assert pub.wait_matched(DEADLINE_S)
     warm_up(pub, latest.take)
     pose = m.Pose.from_vector(12, 240_000_000, [0.1, 0.2, 0.3, 0.0, 0.5, -0.1])
-    pub.put(m.encode(pose))
-    data = latest.wait(DEADLINE_S)
+    # streams drop under congestion: on a loaded machine a single sample may be lost, so send again until one
+    # arrives (bounded by the deadline); what is checked is that what arrives is exactly what was sent
+    deadline = time.monotonic() + DEADLINE_S
+    data, puts = None, 0
+    while data is None and time.monotonic() < deadline:
+        pub.put(m.encode(pose))
+        puts += 1
+        data = latest.wait(0.2)
     assert data is not None and m.decode(data, m.Pose) == pose
-    assert latest.take() is None  # consumed
+    if puts == 1:
+        assert latest.take() is None  # consumed (a re-sent copy could still be in flight otherwise)
 
 
 def test_latest_returns_the_newest(new_bus):

@@ -119,7 +119,7 @@ def test_config_errors_name_the_key():
         dataclasses.replace(base, bus=dataclasses.replace(base.bus, ids=(1, 2), calibration=()), safety=two)
     # the device modes are real time only; device settings need the device mode
     assert cli.main(["up", "--devices", "pty", "--lockstep"]) == 2
-    assert cli.main(["up", "--set", "servos.rate_hz=20"]) == 2
+    assert cli.main(["up", "--lockstep", "--set", "servos.rate_hz=20"]) == 2  # lockstep = the sim on the bus
     assert cli.main(["sim", "--devices", "bus", "--devices-file", "x.json"]) == 2
     assert cli.main(["servos", "--lockstep"]) == 2 and cli.main(["tracker", "--lockstep"]) == 2
     # the experiment services never see the device tables: the launcher routes those overrides
