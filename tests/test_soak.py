@@ -59,7 +59,7 @@ def children_by_name(pid: int) -> dict[str, int]:
 @pytest.mark.timeout(DURATION_S + 600)
 def test_soak_records_everything_and_memory_stays_flat(tmp_path):
     cmd = [sys.executable, "-m", "common.cli", "up", "--method", "ldn3", "--gain", "high", "--seed", "5",
-           "--duration", str(DURATION_S), "--out", str(tmp_path), "--json"]
+           "--duration", str(DURATION_S), "--devices", "bus", "--out", str(tmp_path), "--json"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("SOFTSMITH_ZENOH")}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     samples: dict[str, list[tuple[float, float]]] = {n: [] for n in NAMES}
