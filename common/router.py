@@ -27,12 +27,21 @@ from common.errors import BusError, ConfigError
 log = logging.getLogger("softsmith.router")
 
 
-def run_router(listen: Sequence[str], stop: threading.Event, *, ready: threading.Event | None = None) -> None:
+def run_router(
+    listen: Sequence[str],
+    stop: threading.Event,
+    *,
+    ready: threading.Event | None = None,
+    zenoh_config_file: str = "",
+) -> None:
     """Open a router listening on ``listen``; set ``ready`` once listening; close it when ``stop`` is set.
 
+    ``zenoh_config_file`` (a Zenoh JSON5 file, e.g. TLS + access control from ``common.security``) is read
+    first; softsmith's own keys (mode, endpoints, multicast scouting off) are applied over it.
     Raises ConfigError for a bad endpoint and BusError if the session cannot be opened (port taken).
     """
-    config = BusConfig(mode="router", connect=(), listen=tuple(listen), multicast_scouting=False)
+    config = BusConfig(mode="router", connect=(), listen=tuple(listen), multicast_scouting=False,
+                       zenoh_config_file=zenoh_config_file)
     try:
         session = zenoh.open(zenoh_config(config))
     except zenoh.ZError as exc:

@@ -48,10 +48,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
-from common.bus import BusConfig, check_endpoint, zenoh_config
-from common.errors import BusError, ConfigError, SoftsmithError
+from common.bus import BusConfig, check_endpoint
+from common.errors import ConfigError, SoftsmithError
+from common.router import run_router
 from common.topics import SERVICES, Topics, check_name
 
 log = logging.getLogger("softsmith.security")
@@ -274,20 +273,8 @@ def make_deployment(directory: str | Path, robot: str = "sim0", *, hosts: Iterab
 
 def run_secure_router(listen: Sequence[str], config_file: str | Path, stop: threading.Event, *,
                       ready: threading.Event | None = None) -> None:
-    """Like :func:`common.router.run_router`, with the TLS + ACL config file; closes when ``stop`` is set."""
-    config = BusConfig(mode="router", connect=(), listen=tuple(listen), zenoh_config_file=str(config_file))
-    try:
-        session = zenoh.open(zenoh_config(config))
-    except zenoh.ZError as exc:
-        raise BusError(f"cannot open the secured router on {list(listen)}: {exc}") from exc
-    try:
-        log.info("secured router %s listening on %s", session.zid(), ", ".join(listen))
-        if ready is not None:
-            ready.set()
-        stop.wait()
-    finally:
-        session.close()
-        log.info("router closed")
+    """:func:`common.router.run_router` with the TLS + ACL config file; closes when ``stop`` is set."""
+    run_router(listen, stop, ready=ready, zenoh_config_file=str(config_file))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
