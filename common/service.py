@@ -177,3 +177,12 @@ def _config_query(service: Service, payload: bytes | None) -> bytes:
                              f"got {type(changes).__name__}")
         configure(changes)
     return json.dumps(service.status()).encode()
+
+
+def serve_args(args: argparse.Namespace, make: Callable[[Bus], Service]) -> int:
+    """The body of every ``softsmith <service>`` command: SIGINT/SIGTERM stop the loop, the bus comes from
+    the arguments and the environment, :func:`serve` runs the service. Returns the exit status (0)."""
+    stop = threading.Event()
+    install_stop_signals(stop)
+    serve(make, bus_config=bus_config_from_args(args), robot=args.robot, stop=stop)
+    return 0

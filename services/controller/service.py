@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import threading
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -49,10 +48,8 @@ from common.errors import ConfigError, InputError
 from common.service import (
     CountingPublisher,
     add_service_arguments,
-    bus_config_from_args,
-    install_stop_signals,
     load_with_service_sections,
-    serve,
+    serve_args,
 )
 from common.topics import Topics
 from experiments.config import GAIN_CHOICES, ExperimentConfig, check_choice, default_config_path
@@ -359,15 +356,10 @@ def controller(args: argparse.Namespace) -> int:
         defaults=[default_config_path()],
     )
     topics = Topics(args.robot)
-    stop = threading.Event()
-    install_stop_signals(stop)
-    serve(
+    return serve_args(
+        args,
         lambda bus: ControllerService(bus, config, gain=args.gain, use_predictor=not args.baseline,
                                       lockstep=args.lockstep, topics=topics,
                                       external_reference=args.external_reference,
                                       params=own["controller_service"]),
-        bus_config=bus_config_from_args(args),
-        robot=args.robot,
-        stop=stop,
     )
-    return 0

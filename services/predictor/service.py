@@ -46,10 +46,8 @@ from common.errors import ConfigError, InputError, RecordingError
 from common.service import (
     CountingPublisher,
     add_service_arguments,
-    bus_config_from_args,
-    install_stop_signals,
     load_with_service_sections,
-    serve,
+    serve_args,
 )
 from common.topics import Topics
 from experiments.config import ExperimentConfig, default_config_path
@@ -375,13 +373,8 @@ def predictor(args: argparse.Namespace) -> int:
         defaults=[default_config_path()],
     )
     topics = Topics(args.robot)
-    stop = threading.Event()
-    install_stop_signals(stop)
-    serve(
+    return serve_args(
+        args,
         lambda bus: PredictorService(bus, config, method=args.method, lockstep=args.lockstep, topics=topics,
                                      params=own["predictor_service"], snapshot_path=args.snapshot),
-        bus_config=bus_config_from_args(args),
-        robot=args.robot,
-        stop=stop,
     )
-    return 0

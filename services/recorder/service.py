@@ -20,7 +20,7 @@ from typing import Any
 
 from common.bus import Bus
 from common.errors import RecordingError
-from common.service import add_service_arguments, bus_config_from_args, install_stop_signals, serve
+from common.service import add_service_arguments, bus_config_from_args, install_stop_signals, serve_args
 from common.topics import Topics
 from services.recorder.mcap_io import McapRecorder, read_mcap
 
@@ -68,11 +68,7 @@ def add_recorder_arguments(parser: argparse.ArgumentParser) -> None:
 
 def recorder(args: argparse.Namespace) -> int:
     topics = Topics(args.robot)
-    stop = threading.Event()
-    install_stop_signals(stop)
-    serve(lambda bus: RecorderService(bus, args.out, topics=topics), bus_config=bus_config_from_args(args),
-          robot=args.robot, stop=stop)
-    return 0
+    return serve_args(args, lambda bus: RecorderService(bus, args.out, topics=topics))
 
 
 def replay_into(bus: Bus, path: str | Path, *, speed: float = 1.0, stop: threading.Event | None = None) -> int:

@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -54,10 +53,8 @@ from common.bus import Bus
 from common.errors import ConfigError, DeviceError
 from common.service import (
     add_service_arguments,
-    bus_config_from_args,
-    install_stop_signals,
     load_with_service_sections,
-    serve,
+    serve_args,
 )
 from common.topics import Topics
 from services.servos.dynamixel import DynamixelBus, DynamixelParams
@@ -330,8 +327,4 @@ def servos(args: argparse.Namespace) -> int:
                           "drop --lockstep")
     config = load_servos_config(args.config, args.overrides)
     topics = Topics(args.robot)
-    stop = threading.Event()
-    install_stop_signals(stop)
-    serve(lambda bus: ServosService(bus, config, topics=topics), bus_config=bus_config_from_args(args),
-          robot=args.robot, stop=stop)
-    return 0
+    return serve_args(args, lambda bus: ServosService(bus, config, topics=topics))

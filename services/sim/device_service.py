@@ -42,7 +42,7 @@ from common import config as cfg
 from common import messages as msg
 from common.bus import Bus
 from common.errors import ConfigError
-from common.service import SERVICE_SECTIONS, bus_config_from_args, install_stop_signals, serve
+from common.service import SERVICE_SECTIONS, serve_args
 from common.topics import Topics
 from experiments.config import ExperimentConfig, default_config_path
 from services.servos.dynamixel import DynamixelParams
@@ -287,8 +287,6 @@ def sim(args: argparse.Namespace) -> int:
     duration_s = args.duration if args.duration is not None else config.protocol.duration_s
     n_ticks = int(round(duration_s / config.arm.dt_s))
     topics = Topics(args.robot)
-    stop = threading.Event()
-    install_stop_signals(stop)
 
     def make(bus: Bus) -> DeviceSimService:
         service = DeviceSimService(bus, config, servos, aurora, seed=args.seed, n_ticks=n_ticks,
@@ -298,8 +296,7 @@ def sim(args: argparse.Namespace) -> int:
             write_devices_file(args.devices_file, service.paths)
         return service
 
-    serve(make, bus_config=bus_config_from_args(args), robot=args.robot, stop=stop)
-    return 0
+    return serve_args(args, make)
 
 
 __all__ = ["DeviceSimService", "load_device_sim_config", "write_devices_file", "add_sim_arguments", "sim"]

@@ -42,10 +42,8 @@ from common.errors import ConfigError, InputError
 from common.service import (
     CountingPublisher,
     add_service_arguments,
-    bus_config_from_args,
-    install_stop_signals,
     load_with_service_sections,
-    serve,
+    serve_args,
 )
 from common.topics import Topics
 from experiments.config import ExperimentConfig, default_config_path
@@ -300,14 +298,9 @@ def sim(args: argparse.Namespace) -> int:
     duration_s = args.duration if args.duration is not None else config.protocol.duration_s
     n_ticks = int(round(duration_s / config.arm.dt_s))
     topics = Topics(args.robot)
-    stop = __import__("threading").Event()
-    install_stop_signals(stop)
-    serve(
+    return serve_args(
+        args,
         lambda bus: SimService(bus, config, seed=args.seed, lockstep=args.lockstep, n_ticks=n_ticks,
                                topics=topics, params=own["sim_service"],
                                fault_injection=getattr(args, "fault_injection", False)),
-        bus_config=bus_config_from_args(args),
-        robot=args.robot,
-        stop=stop,
     )
-    return 0

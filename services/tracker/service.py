@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -50,10 +49,8 @@ from common.bus import Bus
 from common.errors import ConfigError, DeviceError, MessageError
 from common.service import (
     add_service_arguments,
-    bus_config_from_args,
-    install_stop_signals,
     load_with_service_sections,
-    serve,
+    serve_args,
 )
 from common.topics import Topics
 from services.tracker.aurora import AuroraParams, AuroraTracker, ToolPose
@@ -293,8 +290,4 @@ def tracker(args: argparse.Namespace) -> int:
                           "drop --lockstep")
     config = load_tracker_config(args.config, args.overrides)
     topics = Topics(args.robot)
-    stop = threading.Event()
-    install_stop_signals(stop)
-    serve(lambda bus: TrackerService(bus, config, topics=topics, wait_start=args.wait_start),
-          bus_config=bus_config_from_args(args), robot=args.robot, stop=stop)
-    return 0
+    return serve_args(args, lambda bus: TrackerService(bus, config, topics=topics, wait_start=args.wait_start))
