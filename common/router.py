@@ -19,9 +19,7 @@ import sys
 import threading
 from collections.abc import Sequence
 
-import zenoh
-
-from common.bus import DEFAULT_ENDPOINT, ENV_LISTEN, BusConfig, zenoh_config
+from common.bus import DEFAULT_ENDPOINT, ENV_LISTEN, BusConfig, ZenohBus
 from common.errors import BusError, ConfigError
 
 log = logging.getLogger("softsmith.router")
@@ -43,17 +41,15 @@ def run_router(
     config = BusConfig(mode="router", connect=(), listen=tuple(listen), multicast_scouting=False,
                        zenoh_config_file=zenoh_config_file)
     try:
-        session = zenoh.open(zenoh_config(config))
-    except zenoh.ZError as exc:
+        bus = ZenohBus(config)  # the bus owns Zenoh: the router is a bus session in mode "router"
+    except BusError as exc:
         raise BusError(f"cannot open the router on {list(listen)}: {exc}") from exc
-    try:
-        log.info("router %s listening on %s", session.zid(), ", ".join(listen))
+    with bus:
+        log.info("router %s listening on %s", bus.session.zid(), ", ".join(listen))
         if ready is not None:
             ready.set()
         stop.wait()
-    finally:
-        session.close()
-        log.info("router closed")
+    log.info("router closed")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
