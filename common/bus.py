@@ -12,6 +12,8 @@ Services see only :class:`Bus` (payloads are ``bytes``; :mod:`common.messages` e
     bus.poll_queries() -> int                           poll_queries() from the service's own loop
     bus.query(key, payload, timeout_s) -> PendingQuery  .result() -> bytes|None
     bus.get(key, payload, timeout_s)   -> bytes|None    (= query(...).result())
+    bus.wait_activity(timeout_s) -> bool                sleep until any latest/queue of the session
+                                                        receives (the service loop's idle wait)
     bus.close()                                         (also a context manager)
 
 Semantics (both implementations):
@@ -448,6 +450,15 @@ class Bus(ABC):
         """Query ``key`` and wait at most ``timeout_s`` for the first successful reply."""
         return self.query(key, payload, timeout_s=timeout_s).result()
 
+    def wait_activity(self, timeout_s: float) -> bool:
+        """Sleep until a sample arrives on any ``latest``/``queue`` of this session, at most
+        ``timeout_s``; True if one did. The flag is cleared on return, so the pattern
+        ``while ...: poll every channel; if nothing: wait_activity(t)`` never sleeps through a sample
+        that arrived while the channels were being polled (it is seen by the next pass)."""
+        fired = self._activity.wait(max(0.0, timeout_s))
+        self._activity.clear()
+        return fired
+
     @abstractmethod
     def close(self) -> None:
         """Undeclare everything and close the session (idempotent)."""
@@ -554,6 +565,7 @@ class _Wakeup:
 
     def __init__(self, bus: ZenohBus, key: str):
         self.event = threading.Event()
+        self._activity = bus._activity
         self._sub = bus._call(
             f"subscribe {key}",
             bus._session.declare_subscriber,
@@ -563,6 +575,7 @@ class _Wakeup:
 
     def _notify(self, _sample: Any) -> None:
         self.event.set()
+        self._activity.set()
 
     def wait(self, fn: Callable[[], Any], timeout_s: float) -> Any:
         """Call ``fn`` until it returns non-None, sleeping on the event in between, up to ``timeout_s``."""
@@ -755,6 +768,7 @@ class ZenohBus(Bus):
     def __init__(self, config: BusConfig | None = None):
         self.config = config if config is not None else BusConfig()
         self._lock = threading.Lock()
+        self._activity = threading.Event()  # set by every subscription's wake-up callback
         self._closed = False
         self._queryables: list[_ZenohQueryable] = []
         self._entities: list[Any] = []
@@ -929,6 +943,7 @@ class MemoryHub:
             for sub in self.subs:
                 if key_intersects(sub.key, key):
                     sub.push(key, payload)
+                    sub._bus._activity.set()
             self.cond.notify_all()
 
     def alive(self, key: str) -> bool:
@@ -938,6 +953,7 @@ class MemoryHub:
 
 class _MemorySub:
     key: str
+    _bus: MemoryBus
 
     def push(self, key: str, payload: bytes) -> None:
         raise NotImplementedError
@@ -1090,6 +1106,7 @@ class MemoryBus(Bus):
 
     def __init__(self, hub: MemoryHub | None = None):
         self.hub = hub if hub is not None else MemoryHub()
+        self._activity = threading.Event()
         self._closed = False
         self._subs: list[_MemorySub] = []
         self._tokens: list[_MemoryToken] = []

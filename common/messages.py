@@ -140,20 +140,30 @@ def _check_numeric_tree(cls_name: str, name: str, value: Any, depth: int) -> Non
 
 
 def _check_array(cls_name: str, name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
-    """Read-only float64 copy of ``value`` with ``shape`` (``None`` = any length >= 1), all finite."""
-    _check_numeric_tree(cls_name, name, value, len(shape))
-    try:
+    """Read-only float64 copy of ``value`` with ``shape`` (``None`` = any length >= 1), all finite.
+
+    Every message field and every decoded payload passes through here, so the two common cases take a
+    short path with the same verdicts: a float ndarray (built by a service) and a flat list of Python
+    floats (what msgpack decodes). Anything else gets the full type walk."""
+    if isinstance(value, np.ndarray) and value.dtype.kind == "f":
         arr = np.array(value, dtype=np.float64)
-    except OverflowError as exc:
-        raise MessageRejected("non_finite", f"{cls_name}.{name}: integer too large for a float") from exc
-    except ValueError as exc:  # ragged nesting
-        raise MessageRejected("shape", f"{cls_name}.{name}: not a rectangular array ({exc})") from exc
-    want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
-    if arr.ndim != len(shape) or any(
-        (s is None and d < 1) or (s is not None and d != s) for d, s in zip(arr.shape, shape, strict=True)
+    elif len(shape) == 1 and type(value) is list and all(type(v) is float for v in value):
+        arr = np.array(value, dtype=np.float64)
+    else:
+        _check_numeric_tree(cls_name, name, value, len(shape))
+        try:
+            arr = np.array(value, dtype=np.float64)
+        except OverflowError as exc:
+            raise MessageRejected("non_finite", f"{cls_name}.{name}: integer too large for a float") from exc
+        except ValueError as exc:  # ragged nesting
+            raise MessageRejected("shape", f"{cls_name}.{name}: not a rectangular array ({exc})") from exc
+    if arr.shape != shape and (
+        arr.ndim != len(shape)
+        or any((s is None and d < 1) or (s is not None and d != s) for d, s in zip(arr.shape, shape, strict=True))
     ):
+        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
         raise MessageRejected("shape", f"{cls_name}.{name}: expected shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise MessageRejected("non_finite", f"{cls_name}.{name}: contains NaN or Inf")
     arr.flags.writeable = False
     return arr
@@ -188,7 +198,9 @@ class Message:
                 checked: Any = _check_array(name, field, value, cls.ARRAYS[field])
             elif kind == "int":
                 lo = 0 if field in ("tick", "stamp_ns") else _INT64_MIN
-                checked = _check_int(name, field, value, lo=lo)
+                # a plain int in range (nearly always) needs no further look
+                checked = value if type(value) is int and lo <= value <= _INT64_MAX else _check_int(
+                    name, field, value, lo=lo)
             elif kind == "float":
                 checked = _check_float(name, field, value)
             elif kind == "bool":
@@ -271,8 +283,9 @@ class Pose(Message):
 
     def _check_values(self) -> None:
         q = self.orientation_xyzw
-        # components of a unit quaternion are <= 1; checking first keeps norm() from overflowing
-        norm = float(np.linalg.norm(q)) if np.all(np.abs(q) <= 2.0) else math.inf
+        x, y, z, w = q.tolist()
+        # components of a unit quaternion are <= 1; checking first keeps the norm from overflowing
+        norm = math.sqrt(x * x + y * y + z * z + w * w) if max(abs(x), abs(y), abs(z), abs(w)) <= 2.0 else math.inf
         if not abs(norm - 1.0) <= QUAT_NORM_TOLERANCE:
             raise MessageRejected(
                 "value", f"Pose.orientation_xyzw: norm {norm:.6g} is not 1 within {QUAT_NORM_TOLERANCE}"

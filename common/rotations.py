@@ -24,6 +24,8 @@ These are pure functions: no state, no I/O. Non-finite input raises ``InputError
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -43,7 +45,7 @@ def _as_array(value: ArrayLike, last_shape: tuple[int, ...], name: str) -> np.nd
     nd = len(last_shape)
     if arr.ndim < nd or arr.shape[arr.ndim - nd :] != last_shape:
         raise InputError(f"{name}: expected shape (..., {', '.join(map(str, last_shape))}), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise InputError(f"{name}: contains NaN or Inf")
     return arr
 
@@ -51,6 +53,12 @@ def _as_array(value: ArrayLike, last_shape: tuple[int, ...], name: str) -> np.nd
 def quat_normalize(quat_xyzw: ArrayLike) -> np.ndarray:
     """``q / |q|``; a zero quaternion has no direction and raises InputError."""
     q = _as_array(quat_xyzw, (4,), "quat_xyzw")
+    if q.shape == (4,):
+        x, y, z, w = q.tolist()
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        if n < 1e-12:
+            raise InputError("quat_xyzw: zero quaternion cannot be normalised")
+        return q / n
     norm = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(norm < 1e-12):
         raise InputError("quat_xyzw: zero quaternion cannot be normalised")
@@ -63,6 +71,13 @@ def rotvec_to_quat(rotvec_rad: ArrayLike) -> np.ndarray:
     ``sin(theta/2)/theta`` near 0 is ``1/2 - theta^2/48 + theta^4/3840``.
     """
     r = _as_array(rotvec_rad, (3,), "rotvec_rad")
+    if r.shape == (3,):  # one vector (every message): the same formulas in scalar math, ~5x faster
+        rx, ry, rz = r.tolist()
+        th = math.sqrt(rx * rx + ry * ry + rz * rz)
+        th2 = th * th
+        k = 0.5 - th2 / 48.0 + th2 * th2 / 3840.0 if th < _SMALL_ANGLE_RAD else math.sin(th / 2.0) / th
+        sign = -1.0 if math.cos(th / 2.0) < 0.0 else 1.0
+        return np.array([sign * k * rx, sign * k * ry, sign * k * rz, sign * math.cos(th / 2.0)])
     theta = np.linalg.norm(r, axis=-1, keepdims=True)
     small = theta < _SMALL_ANGLE_RAD
     theta2 = theta * theta
@@ -79,6 +94,15 @@ def quat_to_rotvec(quat_xyzw: ArrayLike) -> np.ndarray:
     So ``|r| <= pi``. ``theta/sin(theta/2)`` near 0 is ``2 + theta^2/12 + 7 theta^4/2880``.
     """
     q = quat_normalize(quat_xyzw)
+    if q.shape == (4,):  # one quaternion (every message): the same formulas in scalar math
+        x, y, z, w = q.tolist()
+        if w < 0.0:
+            x, y, z, w = -x, -y, -z, -w
+        sin_half = math.sqrt(x * x + y * y + z * z)
+        th = 2.0 * math.atan2(sin_half, w)
+        th2 = th * th
+        k = 2.0 + th2 / 12.0 + 7.0 * th2 * th2 / 2880.0 if th < _SMALL_ANGLE_RAD else th / sin_half
+        return np.array([k * x, k * y, k * z])
     q = np.where(q[..., 3:4] < 0.0, -q, q)
     v = q[..., :3]
     w = q[..., 3:4]

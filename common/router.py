@@ -19,7 +19,7 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from common.bus import DEFAULT_ENDPOINT, ENV_LISTEN, BusConfig, ZenohBus
+from common.bus import DEFAULT_ENDPOINT, ENV_CONFIG_FILE, ENV_LISTEN, BusConfig, ZenohBus
 from common.errors import BusError, ConfigError
 
 log = logging.getLogger("softsmith.router")
@@ -78,7 +78,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     try:
-        run_router(listen, stop)
+        run_router(listen, stop, zenoh_config_file=os.environ.get(ENV_CONFIG_FILE, "").strip())
     except (ConfigError, BusError) as exc:
         log.error("%s", exc)
         return 2

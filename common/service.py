@@ -1,13 +1,22 @@
 """What every ``softsmith <service>`` process shares: arguments, signals, the bus, liveliness, status.
 
 A service is a class with ``poll(now_s) -> bool`` (one pass of its loop: take what arrived, act,
-publish; returns whether it did anything) and ``status() -> dict``; :func:`serve` runs it:
+publish; returns whether it did anything), ``status() -> dict`` and optionally ``idle_wait_s(now_s)
+-> float`` (how long it may sleep when nothing arrives: the time to its next deadline, e.g. the sim's
+next tick); :func:`serve` runs it:
 
 - opens the bus (``BusConfig`` + the ``SOFTSMITH_ZENOH_*`` environment), always closes it;
 - declares the liveliness token ``softsmith/<robot>/<service>/alive`` and a queryable
   ``softsmith/<robot>/<service>/config`` answering the service's effective config and status as JSON;
 - turns SIGINT / SIGTERM into a stop event (no work in the handler) and loops ``poll`` until it is set
-  or the service says it is finished, sleeping briefly when a pass did nothing.
+  or the service says it is finished.
+
+Idle waiting is event-driven: a pass that did nothing sleeps in :meth:`Bus.wait_activity` until a
+sample arrives on any of the service's subscriptions, or until its ``idle_wait_s`` deadline
+(:data:`DEFAULT_IDLE_WAIT_S` for a service that gives none; never longer than :data:`MAX_IDLE_WAIT_S`,
+so config/status queries are answered within it). The loop used to poll every 0.2 ms instead: each
+idle service then burned ~9 % of a core (controller and predictor measured idle, 2-core VM), eight
+of them half a core, and that contention was in every real-time latency.
 
 A ``get`` with a payload on the config queryable is a write: the payload (a JSON object) goes to the
 service's ``configure(changes)`` if it has one (runtime switches such as the sim's fault injection),
@@ -38,7 +47,10 @@ from common.topics import Topics
 
 log = logging.getLogger("softsmith.service")
 
-IDLE_SLEEP_S = 0.0002
+#: how long a pass that did nothing may sleep when the service names no deadline (s)
+DEFAULT_IDLE_WAIT_S = 0.001
+#: the longest idle sleep whatever the service says: queries wait at most this long (s)
+MAX_IDLE_WAIT_S = 0.01
 
 #: the per-service config tables (each built by its own service; see the module docstring); ``servos``
 #: and ``tracker`` are the device services' tables
@@ -99,6 +111,14 @@ class Service(Protocol):
     def close(self) -> None: ...
 
 
+def idle_wait_for(service: Service, now_s: float) -> float:
+    """How long the loop may sleep after an idle pass: the service's ``idle_wait_s`` (if it has one),
+    clipped to [0, MAX_IDLE_WAIT_S]."""
+    hint = getattr(service, "idle_wait_s", None)
+    wait_s = DEFAULT_IDLE_WAIT_S if hint is None else hint(now_s)
+    return min(MAX_IDLE_WAIT_S, max(0.0, wait_s))
+
+
 def add_service_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments every service takes (the run's config and the bus)."""
     parser.add_argument("--config", action="append", default=[], metavar="FILE",
@@ -146,11 +166,13 @@ def serve(
         while not stop.is_set() and not service.finished:
             now = time.monotonic()
             busy = service.poll(now)
-            if now - last_query > 0.01:
+            if now - last_query >= MAX_IDLE_WAIT_S:
                 bus.poll_queries()
                 last_query = now
             if not busy:
-                time.sleep(IDLE_SLEEP_S)
+                wait_s = idle_wait_for(service, now)
+                if wait_s > 0.0:
+                    bus.wait_activity(wait_s)
         bus.poll_queries()
         token.close()
         log.info("%s: stopping (%s)", service.name, json.dumps(service.status()))

@@ -152,6 +152,32 @@ def test_two_sessions_exchange_messages(new_bus):
         assert latest.take() is None  # consumed (a re-sent copy could still be in flight otherwise)
 
 
+def test_wait_activity_wakes_on_a_sample_and_times_out_without_one(new_bus):
+    a, b = new_bus(), new_bus()
+    queue = b.queue(T.pose, 16)
+    latest = b.latest(T.servo_command)
+    pose_pub, command_pub = a.publisher(T.pose), a.publisher(T.servo_command)
+    assert pose_pub.wait_matched(DEADLINE_S) and command_pub.wait_matched(DEADLINE_S)
+    warm_up(pose_pub, queue.drain)
+    warm_up(command_pub, latest.take)
+    b.wait_activity(0.0)  # clear what the warm-up left set
+    t0 = time.monotonic()
+    assert b.wait_activity(0.05) is False  # nothing arrives: the full timeout, then False
+    assert time.monotonic() - t0 >= 0.045
+    for pub, take in ((pose_pub, queue.drain), (command_pub, latest.take)):  # a queue and a latest alike
+        woke = False
+        deadline = time.monotonic() + DEADLINE_S
+        while not woke and time.monotonic() < deadline:  # a stream sample may drop under load: send again
+            pub.put(b"x")
+            woke = b.wait_activity(0.5)
+        assert woke and eventually(take)
+        b.wait_activity(0.0)  # a re-sent copy may have set it again
+    # set while nobody waits (the service was busy polling): the next wait returns at once, then clears
+    pose_pub.put(b"y")
+    assert eventually(lambda: b.wait_activity(0.0) or None)
+    assert b.wait_activity(0.0) is False
+
+
 def test_latest_returns_the_newest(new_bus):
     a, b = new_bus(), new_bus()
     latest = b.latest(T.servo_command)

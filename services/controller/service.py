@@ -321,6 +321,16 @@ class ControllerService:
         self._state_pub.put(msg.encode(state))
         self._last_state = state
 
+    def idle_wait_s(self, now_s: float) -> float:
+        """Idle sleep (``common.service.serve``): to the end of the wait for a pending pose's correction,
+        else to the tracker watchdog's deadline (an arriving sample wakes the loop at once)."""
+        if self._pending and self.use_predictor:
+            wait = LOCKSTEP_WAIT_S if self.lockstep else self.service_params.correction_wait_s
+            return self._pending_since_s + wait - now_s
+        if self.lockstep or self._last_pose_s is None or self.tracker_stale or self.run_over:
+            return math.inf
+        return self._last_pose_s + self.service_params.tracker_timeout_s - now_s
+
     def status(self) -> dict[str, Any]:
         return {
             "service": self.name,

@@ -326,6 +326,13 @@ class PredictorService:
         )
         self._stats_pub.put(msg.encode(stats))
 
+    def idle_wait_s(self, now_s: float) -> float:
+        """Idle sleep (``common.service.serve``): in lockstep, to the end of the wait for u_{k-1} of a
+        pending pose; otherwise until something arrives (the worker thread trains on its own)."""
+        if self._pending and self.lockstep:
+            return self._pending_since_s + APPLIED_WAIT_S - now_s
+        return math.inf
+
     def status(self) -> dict[str, Any]:
         return {
             "service": self.name,

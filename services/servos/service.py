@@ -296,6 +296,12 @@ class ServosService:
         self._down_since_s = None
         self._open_failures = 0
 
+    def idle_wait_s(self, now_s: float) -> float:
+        """Idle sleep (``common.service.serve``): to the next periodic tick (watchdog, feedback), or the
+        next reopen attempt; a command wakes the loop at once."""
+        due_s = self._next_tick_s if self.connected else min(self._next_tick_s, self._next_open_s)
+        return due_s - now_s
+
     def status(self) -> dict[str, Any]:
         return {
             "service": self.name,

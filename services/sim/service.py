@@ -243,6 +243,15 @@ class SimService:
         if self.k % self.shape_every == 0:
             self._shape_pub.put(msg.encode(msg.ArmShape(self.k, stamp, self.arm.backbone_m())))
 
+    def idle_wait_s(self, now_s: float) -> float:
+        """Idle sleep (``common.service.serve``): to the next tick in real time, to the re-send deadline
+        in lockstep (a command wakes the loop at once either way)."""
+        if not self.started or self.done:
+            return math.inf
+        if self.lockstep:
+            return self._last_publish_s + RESEND_AFTER_S - now_s
+        return self._next_tick_s - now_s
+
     def status(self) -> dict[str, Any]:
         return {
             "service": self.name,

@@ -254,6 +254,10 @@ class TrackerService:
         self._down_since_s = None
         self._open_failures = 0
 
+    def idle_wait_s(self, now_s: float) -> float:
+        """Idle sleep (``common.service.serve``): to the next device poll, or the next reopen attempt."""
+        return (self._next_poll_s if self.connected else self._next_open_s) - now_s
+
     def status(self) -> dict[str, Any]:
         return {
             "service": self.name,
