@@ -2,10 +2,12 @@
 
 1. Latency. A router and the controller (+ predictor) run as subprocesses in real time; this process
    plays the robot: every 20 ms it publishes ``servos/applied`` of tick k-1 and ``tracker/pose`` of tick k
-   and times the arrival of ``servos/command`` of tick k. Measured twice in the same run: with the
-   learned predictor in the loop (pose -> predictor -> correction -> controller -> command) and, as the
-   baseline, with the controller alone (pose -> controller -> command). Median and p99 of both, and the
-   ratio (the cost of the predictor hop).
+   and times the arrival of ``servos/command`` of tick k. Measured three times in the same run: with the
+   learned predictor in the loop (pose -> predictor -> correction -> controller -> command), with the
+   controller alone (pose -> controller -> command), and, as the baseline, the floor: an echo service
+   (``bench/echo_service.py``: the same serve loop, decode and encode, no algorithm) - one service
+   hop through the router, which the controller-alone path cannot beat. Median and p99 of each and
+   their ratios to the floor.
 2. Lockstep rate: ``softsmith up --lockstep --no-viz`` (ldn3, 20 s of protocol) in ticks per second of run
    wall time, beside the in-process loop of the same config (the baseline: no bus at all).
 Targets (issue 5): median < 1 ms, p99 < 3 ms, lockstep >= 500 ticks/s.
@@ -33,7 +35,9 @@ from services.sim.arm import Arm
 N_TICKS = 1000
 
 
-def _latency(use_predictor: bool) -> np.ndarray:
+def _latency(path: str) -> np.ndarray:
+    """Pose -> command latencies (ms) over the real-time ticks for ``path``: "predictor" (controller +
+    predictor), "controller" (controller alone) or "echo" (the floor)."""
     config = load_experiment_config()
     with tempfile.TemporaryDirectory() as tmp:
         port = free_port()
@@ -43,12 +47,15 @@ def _latency(use_predictor: bool) -> np.ndarray:
             assert wait_port(port, 20)
             names = ["controller"]
             ctl = ["controller", "--robot", "bench", "--gain", "medium"]
-            if use_predictor:
+            if path == "echo":
+                names = ["echo"]
+                stack.start("echo", ["--robot", "bench"], module="bench.echo_service")
+            elif path == "predictor":
                 stack.start("predictor", ["predictor", "--robot", "bench", "--method", "ldn3"])
                 names.append("predictor")
+                stack.start("controller", ctl)
             else:
-                ctl.append("--baseline")
-            stack.start("controller", ctl)
+                stack.start("controller", [*ctl, "--baseline"])
             topics = Topics("bench")
             with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
                 assert bus.wait_alive([topics.alive(n) for n in names], 90), "services did not come up"
@@ -95,15 +102,17 @@ def _lockstep_rate() -> tuple[float, float]:
 
 def main() -> None:
     rows = []
-    for label, pred in (("controller + predictor", True), ("controller alone (baseline)", False)):
-        lat = _latency(pred)
+    for label, path in (("echo service (floor, baseline)", "echo"), ("controller alone", "controller"),
+                        ("controller + predictor", "predictor")):
+        lat = _latency(path)
         ok = lat[np.isfinite(lat)]
         rows.append((label, np.median(ok), np.percentile(ok, 99), int(np.sum(~np.isfinite(lat)))))
     print(f"pose -> command latency over {N_TICKS - 50} real-time ticks (loopback, Python router):")
+    floor_med, floor_p99 = rows[0][1], rows[0][2]
     for label, med, p99, missed in rows:
-        print(f"  {label:<30} median {med:6.3f} ms   p99 {p99:6.3f} ms   missed {missed}")
-    print(f"  ratio with/without predictor: median {rows[0][1] / rows[1][1]:.2f}x, p99 {rows[0][2] / rows[1][2]:.2f}x"
-          f"   (targets: median < 1 ms, p99 < 3 ms)")
+        print(f"  {label:<32} median {med:6.3f} ms ({med / floor_med:4.2f}x floor)   "
+              f"p99 {p99:6.3f} ms ({p99 / floor_p99:4.2f}x floor)   missed {missed}")
+    print("  targets (controller + predictor): median < 1 ms, p99 < 3 ms")
     dist, inproc = _lockstep_rate()
     print(f"lockstep rate: distributed {dist:.0f} ticks/s vs in-process {inproc:.0f} ticks/s "
           f"(ratio {dist / inproc:.2f}; target >= 500 ticks/s = 10x real time)")
