@@ -187,6 +187,9 @@ class Message:
 
     TYPE: ClassVar[str] = ""
     ARRAYS: ClassVar[Mapping[str, tuple[int | None, ...]]] = {}
+    #: fields added after the schema version was fixed: they have a default and may be absent on the
+    #: wire (payloads written before they existed, e.g. older recordings); every other field is required
+    ADDED_FIELDS: ClassVar[frozenset[str]] = frozenset()
     _KINDS: ClassVar[dict[str, str]] = {}
 
     def __post_init__(self) -> None:
@@ -252,6 +255,9 @@ def _register(cls: type[M]) -> type[M]:
             raise TypeError(f"{cls.__name__}.{f.name}: array field without a shape in ARRAYS")
         kinds[f.name] = kind
     cls._KINDS = kinds
+    defaulted = {f.name for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+    if not cls.ADDED_FIELDS <= defaulted:
+        raise TypeError(f"{cls.__name__}: ADDED_FIELDS {sorted(cls.ADDED_FIELDS - defaulted)} need defaults")
     cls.TYPE = cls.__name__
     _REGISTRY[cls.TYPE] = cls
     return cls
@@ -396,16 +402,20 @@ class Reference(Message):
 @dataclass(frozen=True, eq=False)
 class PredictorStats(Message):
     """Predictor health after tick ``k``: dictionary size, training lag (ticks), mean predictive
-    variance, number of model updates and of rejected training pairs so far."""
+    variance, number of model updates, of rejected training pairs and of relearns (the model was found
+    diverged and emptied) so far."""
 
     dictionary_size: int
     training_lag_ticks: int
     mean_variance: float
     updates: int
     rejected: int
+    relearns: int = 0
+
+    ADDED_FIELDS: ClassVar[frozenset[str]] = frozenset({"relearns"})
 
     def _check_values(self) -> None:
-        for name in ("dictionary_size", "training_lag_ticks", "updates", "rejected"):
+        for name in ("dictionary_size", "training_lag_ticks", "updates", "rejected", "relearns"):
             if getattr(self, name) < 0:
                 raise MessageRejected(
                     "value", f"PredictorStats.{name}: must be >= 0, got {getattr(self, name)}"
@@ -471,13 +481,13 @@ def _unpack(data: Any) -> dict[str, Any]:
 
 def _from_wire(obj: dict[str, Any], cls: type[M]) -> M:
     fields = cls._KINDS
-    missing = [f for f in fields if f not in obj]
+    missing = [f for f in fields if f not in obj and f not in cls.ADDED_FIELDS]
     if missing:
         raise MessageRejected("missing_field", f"{cls.TYPE}: missing field(s) {', '.join(missing)}")
     extra = sorted(set(obj) - set(fields) - {"schema_version", "type"})
     if extra:
         raise MessageRejected("extra_field", f"{cls.TYPE}: unknown field(s) {', '.join(extra)}")
-    return cls(**{f: obj[f] for f in fields})
+    return cls(**{f: obj[f] for f in fields if f in obj})
 
 
 def decode(data: bytes, cls: type[M]) -> M:

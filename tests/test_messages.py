@@ -451,3 +451,17 @@ def test_field_mutations_raise_only_message_error(msg, data):
     payload = msgpack.packb(wire, use_bin_type=True)
     _decode_or_message_error(payload)
     _decode_or_message_error(payload, type(msg))
+
+
+def test_predictor_stats_carry_relearns_and_older_payloads_without_them_still_decode():
+    stats = m.PredictorStats(13, 260_000_000, 120, 7, 1.5e-4, 1000, 3, relearns=2)
+    assert m.decode(m.encode(stats), m.PredictorStats).relearns == 2
+    old = msgpack.packb({k: v for k, v in stats.to_wire().items() if k != "relearns"})  # before the field
+    assert m.decode(old, m.PredictorStats).relearns == 0
+    with pytest.raises(m.MessageRejected) as err:
+        m.decode(msgpack.packb({**stats.to_wire(), "relearns": -1}), m.PredictorStats)
+    assert err.value.reason == "value"
+    # only fields declared as added may be absent: a required field still is missing_field
+    with pytest.raises(m.MessageRejected) as err:
+        m.decode(msgpack.packb({k: v for k, v in stats.to_wire().items() if k != "updates"}), m.PredictorStats)
+    assert err.value.reason == "missing_field"

@@ -216,6 +216,7 @@ class Bench:
         hub = MemoryHub()
         spy = MemoryBus(hub)
         self.corrections = spy.queue(self.topics.correction, 10_000)
+        self.stats = spy.queue(self.topics.predictor_stats, 10_000)
         self.pose_pub = spy.publisher(self.topics.pose)
         self.applied_pub = spy.publisher(self.topics.servo_applied)
         self.svc = PredictorService(MemoryBus(hub), CONFIG, method="ldn3", lockstep=lockstep,
@@ -240,8 +241,11 @@ def test_service_answers_unhealthy_and_relearns_after_divergence():
     assert not c.healthy and np.array_equal(c.delta_pose, np.zeros(6))
     st = b.svc.status()
     assert st["relearns"] == 1 and st["unhealthy"] == 1
-    answers = [b.tick(k)[0] for k in range(81, 100)]
+    answers = [b.tick(k)[0] for k in range(81, 101)]
     assert all(c.healthy for c in answers) and b.svc.predictor.model.dictionary_size > 0
+    stats = [msg.decode(p, msg.PredictorStats) for _k, p in b.stats.drain()]
+    assert [s.relearns for s in stats if s.tick < 80] == [0] * len([s for s in stats if s.tick < 80])
+    assert stats[-1].tick > 80 and stats[-1].relearns == 1  # the stats stream reports it too
     b.svc.close()
 
 

@@ -322,7 +322,7 @@ class PredictorService:
         lag = k - self.last_trained_tick if self.last_trained_tick >= 0 else 0
         stats = msg.PredictorStats(
             k, time.time_ns(), self.predictor.model.dictionary_size, max(lag, 0),
-            float(np.mean(pred.variance)), self.predictor.updates, self.rejected_inputs,
+            float(np.mean(pred.variance)), self.predictor.updates, self.rejected_inputs, self.relearns,
         )
         self._stats_pub.put(msg.encode(stats))
 
