@@ -274,7 +274,7 @@ class Pose(Message):
 
     ``position_m`` (3,) in the tracker/base frame; ``orientation_xyzw`` (4,) unit quaternion, normalised
     on construction (and therefore on decode); one further than ``QUAT_NORM_TOLERANCE`` from unit
-    norm is rejected. ``frame`` is the tracker's tool/port index (-1: unknown or simulated);
+    norm is rejected. ``frame`` is the tracker's frame number (-1: unknown or simulated);
     ``valid=False`` marks a sample the tracker flagged (out of volume, partially occluded) - its
     numbers are still finite. By the timing convention, ``x_k`` reflects commands up to about
     ``u_{k-D}``.
