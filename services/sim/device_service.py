@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -181,6 +182,12 @@ class DeviceSimService:
         self._advance()
         self._next_tick_s += self.dt_s
         return True
+
+    def idle_wait_s(self, now_s: float) -> float:
+        """Idle sleep (``common.service.serve``): to the next tick once the run is going."""
+        if not self.started or self.done:
+            return math.inf
+        return self._next_tick_s - now_s
 
     def _wait_start(self, now_s: float) -> bool:
         for _key, payload in self._control.drain():
