@@ -38,6 +38,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "identify": ("experiments.identify_cli", "identify",
                  "identify the SINDYc model (pysindy) by exciting the simulated arm or from a recording"),
     "tune": ("experiments.tune_cli", "tune", "tune the learned predictor offline on a recording (paper Sec. IV)"),
+    "calibrate": ("experiments.calibrate", "calibrate",
+                  "calibrate the simulated arm and baseline gains against the paper's baseline row (Table I)"),
 }
 
 

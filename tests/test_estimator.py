@@ -192,3 +192,83 @@ def test_weights_with_zero_need_damping():
         EstimatorParams(damping_mu=0.0, residual_weights=(1, 0))
     with pytest.raises(ConfigError):
         EstimatorParams(residual_weights=(-1.0,))
+
+
+def test_centre_jacobian_step_uses_J_at_the_centre_and_converges_to_the_inverse():
+    """jacobian = "centre": M from J0 = dh/du at the centre command, h(u_k) in the residual; the fixed point
+    is still h(u) = v (the exact inverse), reached while J(u) M(J0) stays in the right half plane."""
+    w = 0.1 * np.eye(6) + 0.01
+    mu = 1e-3
+    est = InputEstimator(EstimatorParams(gamma=20.0, damping_mu=mu, jacobian="centre"), TanhMap(w), LOWER, UPPER)
+    centre = np.full(6, 0.1)
+    est.set_centre(centre)
+    j0 = w * (1.0 - np.tanh(centre) ** 2)[None, :]
+    np.testing.assert_allclose(est.jacobian_centre, j0)
+    u = np.array([0.4, -0.3, 0.2, 0.0, -0.5, 0.6])
+    v = np.full(6, 0.02)
+    h = w @ np.tanh(u)
+    expected = u + DT * 20.0 * j0.T @ np.linalg.solve(j0 @ j0.T + mu**2 * np.eye(6), v - h)
+    np.testing.assert_allclose(est.step(np.zeros(6), u, v, DT), expected, rtol=1e-12)
+    # the number the Euler bound is stated for: dt max|eig(gamma J(u) M(J0))|
+    j = w * (1.0 - np.tanh(u) ** 2)[None, :]
+    m0 = j0.T @ np.linalg.inv(j0 @ j0.T + mu**2 * np.eye(6))
+    assert est.stability_number(np.zeros(6), u, DT) == pytest.approx(
+        DT * np.abs(np.linalg.eigvals(20.0 * j @ m0)).max(), rel=1e-9)
+    u_star = np.array([0.4, -0.3, 0.2, 0.0, -0.5, 0.6])
+    v = w @ np.tanh(u_star)
+    u = iterate(est, v, np.zeros(6), 600)
+    np.testing.assert_allclose(u, u_star, atol=1e-6)
+
+
+def test_centre_jacobian_is_evaluated_at_the_models_operating_point():
+    model = static_model(B1)
+    xi = model.coefficients.copy()
+    names = feature_names(6, 6)
+    xi[0, names.index("x0 u0")] = 0.05  # J depends on x: dh0/du0 = B1[0, 0] + 0.05 x~0
+    model = SindyModel(xi, x_ref=np.full(6, 0.3))
+    est = InputEstimator(EstimatorParams(jacobian="centre"), model, LOWER, UPPER)
+    est.set_centre(np.full(6, 0.2))
+    np.testing.assert_allclose(est.jacobian_centre, model.jacobian_u(np.full(6, 0.3), np.full(6, 0.2)))
+    assert abs(est.jacobian_centre[0, 0] - model.jacobian_u(np.zeros(6), np.full(6, 0.2))[0, 0]) > 1e-3
+    with pytest.raises(ConfigError, match="valid: state, centre"):
+        EstimatorParams(jacobian="somewhere")
+
+
+class FlippedMap:
+    """h(u) = w u0 (1 - u0) in the first component: dh/du0 = w (1 - 2 u0) turns round at u0 = 1/2."""
+
+    n_x = 6
+    n_u = 6
+
+    def h_and_jacobian_u(self, x, u):
+        h = np.zeros(6)
+        h[0] = u[0] * (1.0 - u[0])
+        h[1:] = 0.1 * u[1:]
+        jac = np.diag([1.0 - 2.0 * u[0], 0.1, 0.1, 0.1, 0.1, 0.1])
+        return h, jac
+
+
+def test_backtracking_never_steps_where_the_model_residual_grows():
+    """With J frozen at the centre u0 = 0 (slope +1) and a target rate above the map's maximum (1/4 at
+    u0 = 1/2), the plain step walks u0 past the maximum and on, where the residual grows again; with
+    backtracking the residual never increases and u0 stays at the maximum."""
+    big = (-10 * np.ones(6), 10 * np.ones(6))
+    v = np.array([0.5, 0, 0, 0, 0, 0])
+    plain = InputEstimator(EstimatorParams(gamma=20.0, damping_mu=1e-3, jacobian="centre"), FlippedMap(), *big)
+    safe = InputEstimator(EstimatorParams(gamma=20.0, damping_mu=1e-3, jacobian="centre", backtracking_steps=4),
+                          FlippedMap(), *big)
+    for est in (plain, safe):
+        est.set_centre(np.zeros(6))
+    u_p, u_s = np.zeros(6), np.zeros(6)
+    residuals = []
+    for _ in range(200):
+        u_p = plain.step(np.zeros(6), u_p, v, DT)
+        u_s = safe.step(np.zeros(6), u_s, v, DT)
+        residuals.append(abs(v[0] - FlippedMap().h_and_jacobian_u(None, u_s)[0][0]))
+    assert u_p[0] > 2.0  # ran away past the maximum (the snapping mechanism in one dimension)
+    # an accepted step may cross the maximum to a point of no larger residual: at most one step
+    # dt gamma |v - h| = 0.1 away from it
+    assert u_s[0] == pytest.approx(0.5, abs=0.1)
+    assert all(b <= a + 1e-15 for a, b in zip(residuals, residuals[1:], strict=False))
+    with pytest.raises(ConfigError):
+        EstimatorParams(backtracking_steps=-1)

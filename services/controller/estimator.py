@@ -24,6 +24,26 @@ rate. Six servos for the four weighted components of the simulated arm (x, y and
 a two-dimensional null space - the common-mode tension of each module - in which the command would
 otherwise drift (slackening a module's cables until it loses authority).
 
+``jacobian`` says where J in M is evaluated:
+
+- ``"state"``: J = dh/du at (x, u_k) every step (the paper's law).
+- ``"centre"`` (the chord or frozen-Jacobian variant): J0 = dh/du at the centre (x_ref, u_c) - the model's
+  operating point and the start command the controller sets with :meth:`InputEstimator.set_centre` - for M
+  and the centring projector; h(x, u_k) in the residual stays the full model. Why: the simulated arm's static input
+  gain d(xy)/du is nearly constant over the workspace (within a few % over the 5 cm circle), but the
+  identified first-order model's dh/du is not - its x-u and u-u terms absorb the inertia the model lacks,
+  and on the circle the y-row entries of module 2's servos change sign. Inverting that J turned the
+  descent direction round: the estimator drove servos 4/5 the wrong way until they ran into the command
+  range and the arm snapped 60-80 mm off the circle once per revolution. With J0 the direction keeps the
+  arm's sign; the rate error still decays while J(x, u) M(J0) has its eigenvalues in the right half
+  plane (the step: dt max|eig(Gamma J M)| < 2, as below).
+
+``backtracking_steps`` n > 0: after the projection, the step u_{k+1} - u_k is halved (up to n times, then
+no step at all) until the weighted model residual |W (v - h(x, u_{k+1}))| is no larger than
+|W (v - h(x, u_k))|. Where the model's own h slopes against the J0 direction (the same fit artefact, seen
+at high gain on the simulated arm) the plain step runs the command into the limits; with backtracking it
+holds instead. Off (0) by default and in ``config/default.toml`` (docs/calibration.md says why).
+
 Per step (reads x, u_k and v of this tick, produces u_{k+1}): forward Euler then projection onto the
 servo limits::
 
@@ -50,6 +70,7 @@ from numpy.typing import ArrayLike
 from common.errors import ConfigError, InputError, NumericalError
 
 METHODS = ("dls", "transpose")
+JACOBIAN_POINTS = ("state", "centre")
 
 
 class InputMap(Protocol):
@@ -64,13 +85,17 @@ class InputMap(Protocol):
 @dataclass(frozen=True)
 class EstimatorParams:
     """``gamma`` (1/s): one value for all inputs or one per input (a bare number is taken as one value);
-    ``method`` "dls" or "transpose"; ``damping_mu`` the DLS damping in units of J ((m/s)/rad)."""
+    ``method`` "dls" or "transpose"; ``damping_mu`` the DLS damping in units of J ((m/s)/rad);
+    ``jacobian`` "state" (J at (x, u_k)) or "centre" (J at the centre set by ``set_centre``);
+    ``backtracking_steps`` step halvings before a step that increases the model residual is dropped (0 = off)."""
 
     gamma: tuple[float, ...] = (20.0,)
     method: str = "dls"
     damping_mu: float = 0.01
     residual_weights: tuple[float, ...] = (1.0,)
     centring_gain_per_s: float = 0.0
+    jacobian: str = "state"
+    backtracking_steps: int = 0
 
     def __post_init__(self) -> None:
         gamma = self.gamma
@@ -84,6 +109,11 @@ class EstimatorParams:
                 raise ConfigError(f"estimator.gamma entries must be positive and finite, got {gamma!r}")
         if self.method not in METHODS:
             raise ConfigError(f"estimator.method {self.method!r} unknown; valid: {', '.join(METHODS)}")
+        if isinstance(self.backtracking_steps, bool) or not (
+                isinstance(self.backtracking_steps, int) and self.backtracking_steps >= 0):
+            raise ConfigError(f"estimator.backtracking_steps must be an integer >= 0, got {self.backtracking_steps!r}")
+        if self.jacobian not in JACOBIAN_POINTS:
+            raise ConfigError(f"estimator.jacobian {self.jacobian!r} unknown; valid: {', '.join(JACOBIAN_POINTS)}")
         if not (self.damping_mu >= 0 and math.isfinite(self.damping_mu)):
             raise ConfigError(f"estimator.damping_mu must be >= 0 and finite, got {self.damping_mu!r}")
         if not (self.centring_gain_per_s >= 0 and math.isfinite(self.centring_gain_per_s)):
@@ -122,14 +152,23 @@ class InputEstimator:
         if len(params.residual_weights) not in (1, n_x):
             raise ConfigError(f"estimator.residual_weights has {len(params.residual_weights)} entries, need 1 or {n_x}")
         self.weights = np.broadcast_to(np.asarray(params.residual_weights, dtype=float), (n_x,)).copy()
-        self.centre_rad = (lower + upper) / 2.0
         self._eye_u = np.eye(n_u)
-
         self._dls = params.method == "dls"
+        self._frozen = params.jacobian == "centre"
+        self.set_centre((lower + upper) / 2.0)
 
     def set_centre(self, centre_rad: ArrayLike) -> None:
-        """The command the null-space centring pulls towards (the controller sets the start command)."""
+        """The command u_c the null-space centring pulls towards (the controller sets the start command);
+        with ``jacobian = "centre"`` also J0 = dh/du at (x_ref, u_c). x_ref is the model's operating point
+        (the mean pose of its identification data, which starts from the same mid-range command), not a
+        run's measured start pose: the tracker noise on z and the twist is about one x_scale of the model
+        there and would move J0 from run to run."""
         self.centre_rad = np.clip(self._check(centre_rad, self.model.n_u, "centre_rad"), self.lower_rad, self.upper_rad)
+        if self._frozen:
+            x_ref = np.asarray(getattr(self.model, "x_ref", np.zeros(self.model.n_x)), dtype=float)
+            self.jacobian_centre = self.model.h_and_jacobian_u(x_ref, self.centre_rad)[1]
+        else:
+            self.jacobian_centre = None
 
     def _check(self, value: ArrayLike, n: int, name: str) -> np.ndarray:
         arr = np.asarray(value, dtype=float)
@@ -173,22 +212,42 @@ class InputEstimator:
         if not (isinstance(dt_s, int | float) and dt_s > 0 and math.isfinite(dt_s)):
             raise InputError(f"dt_s must be positive and finite, got {dt_s!r}")
         h, jac = self.model.h_and_jacobian_u(x, u)
+        if self._frozen:
+            jac = self.jacobian_centre
         u_dot = self.gamma * self._direction(jac, v - h)
         if self.params.centring_gain_per_s > 0:
             u_dot = u_dot - self.params.centring_gain_per_s * self._null_component(jac, u - self.centre_rad)
         u_next = u + dt_s * u_dot
         if not np.isfinite(u_next).all():
             raise NumericalError(f"input estimator produced a non-finite command from x={x}, u={u}, v={v}")
-        return np.clip(u_next, self.lower_rad, self.upper_rad)
+        u_next = np.clip(u_next, self.lower_rad, self.upper_rad)
+        if self.params.backtracking_steps:
+            u_next = self._backtrack(x, u, v, h, u_next)
+        return u_next
+
+    def _backtrack(self, x: np.ndarray, u: np.ndarray, v: np.ndarray, h: np.ndarray, u_next: np.ndarray) -> np.ndarray:
+        """Halve the step u_next - u (at most ``backtracking_steps`` times, else no step) until the weighted
+        model residual |W (v - h(x, u_next))| is no larger than at u: the step never moves the command where
+        the model itself says the rate error grows (where J(x, u) M has turned round)."""
+        r0 = float(np.sum((self.weights * (v - h)) ** 2))
+        step = u_next - u
+        for _ in range(self.params.backtracking_steps + 1):
+            h_new, _ = self.model.h_and_jacobian_u(x, u + step)
+            if float(np.sum((self.weights * (v - h_new)) ** 2)) <= r0:
+                return u + step
+            step = 0.5 * step
+        return u.copy()
 
     def stability_number(self, x: ArrayLike, u: ArrayLike, dt_s: float) -> float:
-        """dt max|eig(J Gamma M)| at (x, u): the Euler step is stable (locally) when this is < 2."""
+        """dt max|eig(J Gamma M)| at (x, u) (M from J0 with ``jacobian = "centre"``): the Euler step is
+        stable (locally) when this is < 2."""
         x = self._check(x, self.model.n_x, "x")
         u = self._check(u, self.model.n_u, "u")
         _, jac = self.model.h_and_jacobian_u(x, u)
         jac = self.weights[:, None] * jac
+        jm = self.weights[:, None] * self.jacobian_centre if self._frozen else jac
         if self._dls:
-            m = jac.T @ np.linalg.inv(jac @ jac.T + self._mu2_eye)
+            m = jm.T @ np.linalg.inv(jm @ jm.T + self._mu2_eye)
         else:
-            m = jac.T
+            m = jm.T
         return float(dt_s * np.abs(np.linalg.eigvals(jac @ (self.gamma[:, None] * m))).max())

@@ -1,0 +1,599 @@
+"""Calibrate the simulated arm and the baseline gains against the paper's baseline row (``softsmith calibrate``).
+
+The paper reports only its baseline's errors on the real arm (Table I, Baseline row: XY RMS tracking
+error in mm, transient = first 22.3 s and stable = last 37.7 s, at the low, medium and high gains;
+``experiments/data/paper_tables.json``). A *trial* is one setting of the free parameters (a set of
+``--set`` overrides over the base config); it is evaluated by running the baseline with
+:func:`experiments.closed_loop.run_experiment` - the same objects every experiment uses - for every gain
+and every seed, averaging each of the six cells over the seeds, and scoring
+
+    score = (1/6) sum_cells |ln(sim_cell / paper_cell)|
+
+(0 = every cell equal to the paper's; a cell off by a factor 1.25 either way adds ln 1.25 / 6 = 0.037).
+The learned rows are never used: they are what the calibrated simulator predicts.
+
+Search (all randomness from ``--seed``): trial 0 is the base config itself, then ``--trials`` points
+drawn uniformly in the parameter box (log-uniform for log parameters, uniform over the choices of a
+categorical one), then ``--refine`` rounds of local refinement around the best trial so far - each round
+perturbs the best point's unit-box coordinates by a Gaussian of width ``step`` (choices: switched with
+probability ``step``) and halves ``step`` after ``patience`` rounds without improvement. Runs go to a
+process pool of at most 2 workers (the machine is shared; run the search under ``nice -n 19``).
+
+With ``--statistic median`` a cell's value is the median over the seeds instead of the mean (the paper's
+runs spread by 0.5-1.6 mm, so for it the two agree; in the simulator one seed in a different regime - e.g.
+an arm that latches off the circle - can otherwise buy a good mean).
+
+Outputs in ``--out``: ``trials.csv`` (one row per trial: parameters, the six cell values (mean or median)
+and standard deviations over the seeds, score, worst cell), ``runs.csv`` (one row per run), ``best.json`` (the best
+trial with its ``--set`` lines and a TOML snippet) and ``search.json`` (the settings of the search).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import multiprocessing
+import os
+import signal
+import sys
+import time
+import typing
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.errors import ConfigError
+
+GAINS = ("low", "medium", "high")
+PHASES = ("transient", "stable")
+MAX_WORKERS = 2  # the machine has two cores shared with real-time benchmarks
+# per-worker BLAS threads: the runs are parallel across processes already
+_SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                      "NUMBA_NUM_THREADS": "1"}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the target and the score
+
+
+def paper_baseline_row(path: str | Path | None = None) -> dict[tuple[str, str], float]:
+    """The paper's Table I Baseline row, {(gain, phase): XY RMS tracking error in mm}."""
+    from experiments.report import load_paper_tables
+
+    tables = load_paper_tables(path)
+    return {(g, p): float(tables["tracking_mm"][p]["baseline"][g][0]) for g in GAINS for p in PHASES}
+
+
+STATISTICS = ("mean", "median")
+
+
+def cell_means(runs: Iterable[dict[str, Any]]) -> dict[tuple[str, str], tuple[float, float, int]]:
+    """{(gain, phase): (mean, std, n)} of the tracking error over the runs (dicts with gain, transient,
+    stable in mm); a failed run (value None or not finite) makes its cells NaN."""
+    return cell_stats(runs, "mean")
+
+
+def cell_stats(runs: Iterable[dict[str, Any]], statistic: str) -> dict[tuple[str, str], tuple[float, float, int]]:
+    """{(gain, phase): (centre, std, n)} with centre the mean or the median over the seeds (see
+    ``--statistic``); a failed run (value None or not finite) makes its cells NaN."""
+    if statistic not in STATISTICS:
+        raise ConfigError(f"unknown statistic {statistic!r}; valid: {', '.join(STATISTICS)}")
+    values: dict[tuple[str, str], list[float]] = {}
+    for r in runs:
+        for p in PHASES:
+            v = r.get(p)
+            values.setdefault((r["gain"], p), []).append(math.nan if v is None else float(v))
+    out = {}
+    for key, vs in values.items():
+        arr = np.asarray(vs, dtype=float)
+        if not np.isfinite(arr).all():
+            out[key] = (math.nan, math.nan, len(vs))
+        else:
+            centre = float(np.median(arr)) if statistic == "median" else float(arr.mean())
+            out[key] = (centre, float(arr.std(ddof=1)) if len(vs) > 1 else 0.0, len(vs))
+    return out
+
+
+def score(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, str], float]) -> float:
+    """Mean over the paper's cells of |ln(sim / paper)|; inf if a cell is missing, non-finite or <= 0."""
+    terms = []
+    for key, target in paper_mm.items():
+        v = sim_mm.get(key, math.nan)
+        if not (v is not None and math.isfinite(v) and v > 0):
+            return math.inf
+        terms.append(abs(math.log(v / target)))
+    return float(np.mean(terms))
+
+
+def worst_cell(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, str], float]) -> float:
+    """max over the cells of |sim / paper - 1| (the "within 25 %" figure: <= 0.25); inf if a cell is missing."""
+    worst = 0.0
+    for key, target in paper_mm.items():
+        v = sim_mm.get(key, math.nan)
+        if not (v is not None and math.isfinite(v)):
+            return math.inf
+        worst = max(worst, abs(v / target - 1.0))
+    return worst
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the parameter space
+
+
+@dataclass(frozen=True)
+class Param:
+    """One free parameter: a dotted config key over a box [low, high] (log-uniform if ``log``), or one of
+    ``choices`` (strings). A tuple-valued config field (e.g. ``controller.stsmc.k1``) gets one value."""
+
+    key: str
+    low: float = 0.0
+    high: float = 1.0
+    log: bool = False
+    choices: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.choices:
+            return
+        if not (math.isfinite(self.low) and math.isfinite(self.high) and self.high > self.low):
+            raise ConfigError(f"calibration parameter {self.key}: need low < high, got {self.low}, {self.high}")
+        if self.log and self.low <= 0:
+            raise ConfigError(f"calibration parameter {self.key}: a log range needs low > 0, got {self.low}")
+
+    def from_unit(self, t: float) -> float | str:
+        """The value at unit-box coordinate t in [0, 1]."""
+        t = min(max(float(t), 0.0), 1.0)
+        if self.choices:
+            return self.choices[min(int(t * len(self.choices)), len(self.choices) - 1)]
+        if self.log:
+            return float(math.exp(math.log(self.low) + t * (math.log(self.high) - math.log(self.low))))
+        return float(self.low + t * (self.high - self.low))
+
+    def to_unit(self, value: float | str) -> float:
+        """The unit-box coordinate of ``value`` (clipped into the box; a choice maps to its bin centre)."""
+        if self.choices:
+            if value not in self.choices:
+                raise ConfigError(f"calibration parameter {self.key}: {value!r} is not one of {self.choices}")
+            return (self.choices.index(value) + 0.5) / len(self.choices)
+        v = min(max(float(value), self.low), self.high)
+        if self.log:
+            return (math.log(v) - math.log(self.low)) / (math.log(self.high) - math.log(self.low))
+        return (v - self.low) / (self.high - self.low)
+
+    def describe(self) -> str:
+        if self.choices:
+            return f"{self.key} in {{{', '.join(self.choices)}}}"
+        return f"{self.key} in [{self.low:g}, {self.high:g}]{' log' if self.log else ''}"
+
+
+# The space of docs/calibration.md: the arm's free parameters (fixed ones are geometry, masses, stiffnesses
+# chosen for the 1.5-3 Hz first mode, servo data, delay, noise) and the baseline controller's gains.
+DEFAULT_SPACE: tuple[Param, ...] = (
+    Param("arm.backlash_rad", 0.0, 0.7),
+    Param("arm.damping_ratio", 0.04, 0.2, log=True),
+    Param("controller.stsmc.k1", 0.2, 6.0, log=True),
+    Param("controller.stsmc.k2", 0.01, 3.0, log=True),
+    Param("controller.stsmc.integral_limit", 0.01, 1.0, log=True),
+    Param("controller.estimator.gamma", 0.5, 25.0, log=True),
+)
+
+
+def parse_param(text: str) -> Param:
+    """``KEY=LOW:HIGH`` (uniform), ``KEY=LOW:HIGH:log`` (log-uniform) or ``KEY=A|B|C`` (choices)."""
+    if "=" not in text:
+        raise ConfigError(f"--param {text!r}: expected KEY=LOW:HIGH[:log] or KEY=A|B")
+    key, spec = (s.strip() for s in text.split("=", 1))
+    if "|" in spec:
+        choices = tuple(c.strip() for c in spec.split("|") if c.strip())
+        if len(choices) < 2:
+            raise ConfigError(f"--param {text!r}: need at least two choices")
+        return Param(key, choices=choices)
+    parts = spec.split(":")
+    if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] not in ("log", "lin")):
+        raise ConfigError(f"--param {text!r}: expected KEY=LOW:HIGH[:log]")
+    try:
+        low, high = float(parts[0]), float(parts[1])
+    except ValueError as exc:
+        raise ConfigError(f"--param {text!r}: {exc}") from exc
+    return Param(key, low, high, log=len(parts) == 3 and parts[2] == "log")
+
+
+def _field_type(root: type, key: str) -> Any:
+    """The annotated type of dotted ``key`` in the dataclass tree ``root`` (ConfigError naming the choices)."""
+    tp: Any = root
+    for part in key.split("."):
+        if not (isinstance(tp, type) and dataclasses.is_dataclass(tp)):
+            raise ConfigError(f"calibration parameter {key}: {part} is below a value, not a table")
+        hints = typing.get_type_hints(tp)
+        names = [f.name for f in dataclasses.fields(tp)]
+        if part not in names:
+            raise ConfigError(f"calibration parameter {key}: unknown key {part!r}; valid: {', '.join(names)}")
+        tp = hints[part]
+    return tp
+
+
+def _is_tuple(tp: Any) -> bool:
+    return typing.get_origin(tp) is tuple
+
+
+def override_text(param: Param, value: float | str) -> str:
+    """The ``--set`` text for one value (a tuple field gets a one-element array, a choice a TOML string)."""
+    from experiments.config import ExperimentConfig
+
+    tp = _field_type(ExperimentConfig, param.key)
+    if param.choices:
+        return f"{param.key}={json.dumps(str(value))}"
+    number = f"{float(value):.6g}"
+    return f"{param.key}=[{number}]" if _is_tuple(tp) else f"{param.key}={number}"
+
+
+def current_value(config: Any, param: Param) -> float | str:
+    """The value ``config`` holds for the parameter (the first entry of a tuple field)."""
+    obj = config
+    for part in param.key.split("."):
+        obj = getattr(obj, part)
+    if isinstance(obj, tuple):
+        obj = obj[0]
+    return obj if param.choices else float(obj)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# running trials
+
+
+@dataclass(frozen=True)
+class RunJob:
+    trial: int
+    gain: str
+    seed: int
+    overrides: tuple[str, ...]
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(config_paths: tuple[str, ...], base_overrides: tuple[str, ...]) -> None:
+    from experiments.config import load_experiment_config
+    from services.controller.sindy import SindyModel
+
+    _WORKER["paths"] = config_paths
+    _WORKER["base"] = base_overrides
+    config = load_experiment_config(config_paths, base_overrides)
+    _WORKER["model_path"] = config.model.resolved()
+    _WORKER["model"] = SindyModel.load(config.model.resolved())
+
+
+def run_job(job: RunJob) -> dict[str, Any]:
+    """One baseline run of one trial (in a worker); a failure is a row with the error, not an exception."""
+    from experiments.closed_loop import run_experiment
+    from experiments.config import load_experiment_config
+
+    row: dict[str, Any] = {"trial": job.trial, "gain": job.gain, "seed": job.seed}
+    try:
+        config = load_experiment_config(_WORKER["paths"], (*_WORKER["base"], *job.overrides))
+        model = _WORKER["model"] if config.model.resolved() == _WORKER["model_path"] else None
+        result = run_experiment(config, method="baseline", gain=job.gain, seed=job.seed, model=model)
+        tracking = result.metrics.tracking_rms_mm
+        row.update(transient=tracking["transient"], stable=tracking["stable"], wall_s=result.wall_s, error="")
+    except Exception as exc:  # a setting that makes the loop diverge is a bad trial, not a crash of the search
+        row.update(transient=None, stable=None, wall_s=math.nan, error=f"{type(exc).__name__}: {exc}")
+    return row
+
+
+@dataclass
+class Trial:
+    index: int
+    stage: str  # "base", "random" or "refine"
+    unit: np.ndarray
+    values: dict[str, float | str]
+    overrides: tuple[str, ...]
+    runs: list[dict[str, Any]] = field(default_factory=list)
+    cells: dict[tuple[str, str], tuple[float, float, int]] = field(default_factory=dict)
+    score: float = math.inf
+    worst: float = math.inf
+
+
+class Evaluator:
+    """Runs the jobs of a trial on a pool of at most 2 spawned workers (or in process with workers=1)."""
+
+    def __init__(self, config_paths: Sequence[str], base_overrides: Sequence[str], workers: int) -> None:
+        self.config_paths = tuple(config_paths)
+        self.base_overrides = tuple(base_overrides)
+        self.workers = max(1, min(int(workers), MAX_WORKERS))
+        self._pool: ProcessPoolExecutor | None = None
+
+    def __enter__(self) -> Evaluator:
+        if self.workers > 1:
+            saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
+            os.environ.update({k: v for k, v in _SINGLE_THREAD_ENV.items() if saved[k] is None})
+            try:
+                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_init_worker,
+                                                 initargs=(self.config_paths, self.base_overrides))
+                self._pool.submit(int, 0).result()  # start the workers while the environment is set
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+        else:
+            _init_worker(self.config_paths, self.base_overrides)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)  # waits for the running runs (< 1 s each), then the workers end
+
+    def run(self, jobs: list[RunJob]) -> list[dict[str, Any]]:
+        if self._pool is None:
+            return [run_job(j) for j in jobs]
+        return list(self._pool.map(run_job, jobs))
+
+
+def evaluate(trial: Trial, evaluator: Evaluator, seeds: Sequence[int], paper: dict[tuple[str, str], float],
+             statistic: str = "mean") -> Trial:
+    jobs = [RunJob(trial.index, g, s, trial.overrides) for g in GAINS for s in seeds]
+    trial.runs = evaluator.run(jobs)
+    trial.cells = cell_stats(trial.runs, statistic)
+    means = {k: v[0] for k, v in trial.cells.items()}
+    trial.score = score(means, paper)
+    trial.worst = worst_cell(means, paper)
+    return trial
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the search
+
+
+def make_trial(index: int, stage: str, space: Sequence[Param], unit: np.ndarray) -> Trial:
+    unit = np.clip(np.asarray(unit, dtype=float), 0.0, 1.0)
+    values = {p.key: p.from_unit(t) for p, t in zip(space, unit, strict=True)}
+    overrides = tuple(override_text(p, values[p.key]) for p in space)
+    return Trial(index, stage, unit, values, overrides)
+
+
+def perturb(rng: np.random.Generator, space: Sequence[Param], unit: np.ndarray, step: float) -> np.ndarray:
+    """A neighbour of ``unit``: Gaussian of width ``step`` on numbers (reflected into [0, 1]); a categorical
+    coordinate moves to a random other choice with probability ``step``."""
+    out = unit.copy()
+    for i, p in enumerate(space):
+        if p.choices:
+            if rng.random() < step:
+                others = [c for c in p.choices if c != p.from_unit(unit[i])]
+                out[i] = p.to_unit(others[int(rng.integers(len(others)))])
+        else:
+            t = unit[i] + step * rng.standard_normal()
+            t = abs(t) if t < 0 else (2.0 - t if t > 1 else t)  # reflect at the walls
+            out[i] = min(max(t, 0.0), 1.0)
+    return out
+
+
+def search(
+    space: Sequence[Param],
+    evaluator: Evaluator,
+    *,
+    base_config: Any,
+    seeds: Sequence[int],
+    paper: dict[tuple[str, str], float],
+    n_random: int,
+    n_refine: int,
+    rng_seed: int,
+    step: float = 0.15,
+    patience: int = 3,
+    statistic: str = "mean",
+    on_trial: Callable[[Trial], None] = lambda t: None,
+) -> list[Trial]:
+    """Base trial, ``n_random`` uniform trials, then ``n_refine`` refinement rounds (one trial each) around
+    the best so far; returns every trial in order (see the module doc)."""
+    rng = np.random.default_rng(rng_seed)
+    trials: list[Trial] = []
+
+    def run(unit: np.ndarray, stage: str) -> Trial:
+        t = evaluate(make_trial(len(trials), stage, space, unit), evaluator, seeds, paper, statistic)
+        trials.append(t)
+        on_trial(t)
+        return t
+
+    base_unit = np.array([p.to_unit(current_value(base_config, p)) for p in space])
+    best = run(base_unit, "base")
+    for _ in range(n_random):
+        t = run(rng.random(len(space)), "random")
+        if t.score < best.score:
+            best = t
+    stale = 0
+    for _ in range(n_refine):
+        t = run(perturb(rng, space, best.unit, step), "refine")
+        if t.score < best.score:
+            best, stale = t, 0
+        else:
+            stale += 1
+            if stale >= patience:
+                step, stale = step / 2.0, 0
+    return trials
+
+
+def best_trial(trials: Sequence[Trial]) -> Trial:
+    return min(trials, key=lambda t: (t.score, t.index))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# output
+
+
+def _cell_columns() -> list[str]:
+    return [f"{g}_{p}_{s}" for g in GAINS for p in PHASES for s in ("mm", "std_mm")]
+
+
+def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]) -> None:
+    cols = ["trial", "stage", *[p.key for p in space], *_cell_columns(), "score", "worst_cell", "failed_runs"]
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for t in trials:
+            cells = []
+            for g in GAINS:
+                for p in PHASES:
+                    mean, std, _ = t.cells.get((g, p), (math.nan, math.nan, 0))
+                    cells += [f"{mean:.4f}", f"{std:.4f}"]
+            failed = sum(1 for r in t.runs if r["error"])
+            w.writerow([t.index, t.stage, *[t.values[p.key] for p in space], *cells, f"{t.score:.6f}",
+                        f"{t.worst:.4f}", failed])
+
+
+def write_runs_csv(path: Path, trials: Sequence[Trial]) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["trial", "gain", "seed", "transient_mm", "stable_mm", "wall_s", "error"])
+        for t in trials:
+            for r in t.runs:
+                w.writerow([r["trial"], r["gain"], r["seed"], r["transient"], r["stable"], r["wall_s"], r["error"]])
+
+
+def toml_snippet(space: Sequence[Param], trial: Trial) -> str:
+    """The best values as TOML tables (for config/default.toml)."""
+    from experiments.config import ExperimentConfig
+
+    tables: dict[str, list[str]] = {}
+    for p in space:
+        table, name = p.key.rsplit(".", 1)
+        v = trial.values[p.key]
+        if p.choices:
+            text = json.dumps(str(v))
+        else:
+            text = f"{float(v):.6g}"
+            if _is_tuple(_field_type(ExperimentConfig, p.key)):
+                text = f"[{text}]"
+        tables.setdefault(table, []).append(f"{name} = {text}")
+    return "\n\n".join(f"[{table}]\n" + "\n".join(lines) for table, lines in tables.items()) + "\n"
+
+
+def format_cells(trial: Trial, paper: dict[tuple[str, str], float]) -> str:
+    lines = ["gain     phase      sim centre +/- std (mm) paper (mm)   sim/paper"]
+    for g in GAINS:
+        for p in PHASES:
+            mean, std, n = trial.cells.get((g, p), (math.nan, math.nan, 0))
+            lines.append(f"{g:<8} {p:<10} {mean:8.2f} +/- {std:5.2f} (n={n})  {paper[(g, p)]:8.2f}     "
+                         f"{mean / paper[(g, p)]:6.3f}")
+    lines.append(f"score {trial.score:.4f} (mean |ln(sim/paper)|), worst cell {trial.worst:+.1%} off")
+    return "\n".join(lines)
+
+
+def best_record(space: Sequence[Param], trial: Trial, paper: dict[tuple[str, str], float]) -> dict[str, Any]:
+    return {
+        "trial": trial.index,
+        "stage": trial.stage,
+        "score": trial.score,
+        "worst_cell": trial.worst,
+        "values": trial.values,
+        "set": [f"--set {o}" for o in trial.overrides],
+        "toml": toml_snippet(space, trial),
+        "cells_mm": {f"{g}/{p}": {"value": trial.cells[(g, p)][0], "std": trial.cells[(g, p)][1],
+                                  "paper": paper[(g, p)]} for g in GAINS for p in PHASES if (g, p) in trial.cells},
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# CLI
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``0-4`` or ``0,1,2`` (or a mix: ``0-2,7``)."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = part.split("-", 1)
+                seeds.extend(range(int(a), int(b) + 1))
+            elif part:
+                seeds.append(int(part))
+    except ValueError as exc:
+        raise ConfigError(f"--seeds {text!r}: expected e.g. 0-4 or 0,1,2") from exc
+    if not seeds:
+        raise ConfigError(f"--seeds {text!r}: no seed")
+    return tuple(seeds)
+
+
+def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
+    from experiments.commands import add_config_arguments
+
+    parser.add_argument("--trials", type=int, default=40, help="random trials after the base trial (default 40)")
+    parser.add_argument("--refine", type=int, default=20, help="local refinement trials (default 20)")
+    parser.add_argument("--seeds", default="0-2", help="seeds averaged per cell, e.g. 0-4 or 0,3,5 (default 0-2)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the search's own random draws (default 0)")
+    parser.add_argument("--statistic", default="mean", choices=STATISTICS,
+                        help="a cell's value over the seeds: mean (as the paper reports) or median (robust to one "
+                        "seed in a different regime; the paper's spread is small enough that the two agree)")
+    parser.add_argument("--param", action="append", default=[], metavar="KEY=LOW:HIGH[:log]|KEY=A|B",
+                        help="a free parameter; given once or more, these replace the default space "
+                        f"({', '.join(p.key for p in DEFAULT_SPACE)})")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="run length in s (default 60)")
+    parser.add_argument("--workers", type=int, default=MAX_WORKERS, help=f"worker processes, at most {MAX_WORKERS}")
+    parser.add_argument("--out", default="runs/calibrate", help="output folder (default runs/calibrate)")
+    add_config_arguments(parser)
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def calibrate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from experiments.config import ExperimentConfig, load_experiment_config
+
+    if args.trials < 0 or args.refine < 0:
+        raise ConfigError("--trials and --refine must be >= 0")
+    space = tuple(parse_param(p) for p in args.param) if args.param else DEFAULT_SPACE
+    keys = [p.key for p in space]
+    if len(set(keys)) != len(keys):
+        raise ConfigError(f"a calibration parameter is given twice: {keys}")
+    for p in space:
+        _field_type(ExperimentConfig, p.key)  # an unknown key is an error before any run
+    seeds = parse_seeds(args.seeds)
+    base_overrides = list(args.overrides)
+    if args.duration is not None:
+        base_overrides.append(f"protocol.duration_s={float(args.duration)}")
+    base_config = load_experiment_config(args.config, base_overrides)
+    paper = paper_baseline_row()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "search.json").write_text(json.dumps({
+        "space": [p.describe() for p in space], "seeds": list(seeds), "trials": args.trials, "refine": args.refine,
+        "search_seed": args.seed, "statistic": args.statistic, "config": list(args.config), "overrides": base_overrides,
+        "paper_mm": {f"{g}/{p}": paper[(g, p)] for g in GAINS for p in PHASES},
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }, indent=1))
+    trials: list[Trial] = []
+    total = 1 + args.trials + args.refine
+    with tqdm(total=total, desc="softsmith calibrate", unit="trial", file=sys.stderr, disable=None) as bar:
+        def on_trial(t: Trial) -> None:
+            trials.append(t)
+            best = best_trial(trials)
+            bar.set_postfix(score=f"{t.score:.3f}", best=f"{best.score:.3f}")
+            bar.update(1)
+            # written after every trial: an interrupted search keeps what it found
+            write_trials_csv(out / "trials.csv", space, trials)
+            write_runs_csv(out / "runs.csv", trials)
+            (out / "best.json").write_text(json.dumps(best_record(space, best, paper), indent=1))
+
+        # SIGTERM ends the search like Ctrl-C: the pool is shut down on the way out, no orphaned workers
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+        try:
+            with Evaluator(args.config, base_overrides, args.workers) as evaluator:
+                search(space, evaluator, base_config=base_config, seeds=seeds, paper=paper, n_random=args.trials,
+                       n_refine=args.refine, rng_seed=args.seed, statistic=args.statistic, on_trial=on_trial)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+    best = best_trial(trials)
+    print(f"best trial {best.index} ({best.stage}) over seeds {','.join(map(str, seeds))}:")
+    print(format_cells(best, paper))
+    print("\n".join(f"--set {o}" for o in best.overrides))
+    print(toml_snippet(space, best), end="")
+    print(f"results: {out / 'trials.csv'}, {out / 'runs.csv'}, {out / 'best.json'}")
+    return 0

@@ -1,0 +1,179 @@
+"""softsmith calibrate: the score against hand-computed numbers, the parameter space, a tiny end-to-end search."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.cli import main
+from common.errors import ConfigError
+from experiments.calibrate import (
+    GAINS,
+    PHASES,
+    Param,
+    cell_means,
+    cell_stats,
+    override_text,
+    paper_baseline_row,
+    parse_param,
+    parse_seeds,
+    perturb,
+    score,
+    worst_cell,
+)
+from experiments.config import load_experiment_config
+
+PAPER = paper_baseline_row()
+
+
+def test_the_target_is_the_papers_baseline_row():
+    assert PAPER == {
+        ("low", "transient"): 22.92, ("low", "stable"): 21.59,
+        ("medium", "transient"): 11.11, ("medium", "stable"): 14.36,
+        ("high", "transient"): 15.94, ("high", "stable"): 27.63,
+    }
+
+
+def test_score_is_the_mean_absolute_log_ratio():
+    factors = {("low", "transient"): 1.25, ("low", "stable"): 0.8, ("medium", "transient"): 1.0,
+               ("medium", "stable"): 1.0, ("high", "transient"): 2.0, ("high", "stable"): 0.5}
+    sim = {k: PAPER[k] * f for k, f in factors.items()}
+    # by hand: (ln 1.25 + ln 1.25 + 0 + 0 + ln 2 + ln 2) / 6 = (0.2231436 * 2 + 0.6931472 * 2) / 6
+    assert score(sim, PAPER) == pytest.approx(0.3054302, abs=1e-7)
+    assert worst_cell(sim, PAPER) == pytest.approx(1.0)
+    assert score(dict(PAPER), PAPER) == 0.0
+    # 25 % off in every cell, both ways: ln(1.25) and ln(1/0.75) differ - the score is symmetric in the ratio
+    assert score({k: 1.25 * v for k, v in PAPER.items()}, PAPER) == pytest.approx(math.log(1.25))
+    assert worst_cell({k: 0.75 * v for k, v in PAPER.items()}, PAPER) == pytest.approx(0.25)
+
+
+def test_a_missing_or_failed_cell_scores_infinity():
+    sim = dict(PAPER)
+    sim[("high", "stable")] = math.nan
+    assert score(sim, PAPER) == math.inf
+    assert worst_cell(sim, PAPER) == math.inf
+    del sim[("high", "stable")]
+    assert score(sim, PAPER) == math.inf
+    sim[("high", "stable")] = 0.0
+    assert score(sim, PAPER) == math.inf
+
+
+def test_cell_means_over_seeds():
+    runs = [{"gain": "low", "transient": 10.0, "stable": 1.0}, {"gain": "low", "transient": 20.0, "stable": 3.0},
+            {"gain": "high", "transient": None, "stable": 2.0}]
+    cells = cell_means(runs)
+    assert cells[("low", "transient")] == pytest.approx((15.0, math.sqrt(50.0), 2))  # std with ddof = 1
+    assert cells[("low", "stable")] == pytest.approx((2.0, math.sqrt(2.0), 2))
+    assert math.isnan(cells[("high", "transient")][0])  # a failed run fails its cell
+    assert cells[("high", "stable")] == (2.0, 0.0, 1)
+
+
+def test_median_statistic():
+    runs = [{"gain": "low", "transient": v, "stable": v} for v in (10.0, 11.0, 40.0)]
+    assert cell_stats(runs, "median")[("low", "transient")][0] == 11.0
+    assert cell_stats(runs, "mean")[("low", "stable")][0] == pytest.approx(61.0 / 3)
+    with pytest.raises(ConfigError, match="valid: mean, median"):
+        cell_stats(runs, "mode")
+
+
+def test_parameter_box_and_choices():
+    p = Param("controller.stsmc.k1", 0.1, 10.0, log=True)
+    assert p.from_unit(0.5) == pytest.approx(1.0)
+    assert p.from_unit(0.0) == pytest.approx(0.1) and p.from_unit(1.0) == pytest.approx(10.0)
+    assert p.to_unit(1.0) == pytest.approx(0.5)
+    assert p.to_unit(100.0) == 1.0  # clipped into the box
+    lin = Param("arm.backlash_rad", 0.0, 0.5)
+    assert lin.from_unit(0.2) == pytest.approx(0.1)
+    c = Param("controller.stsmc.discretisation", choices=("explicit", "implicit"))
+    assert c.from_unit(0.1) == "explicit" and c.from_unit(0.9) == "implicit"
+    assert c.from_unit(c.to_unit("implicit")) == "implicit"
+    with pytest.raises(ConfigError):
+        Param("arm.backlash_rad", 1.0, 0.5)
+    with pytest.raises(ConfigError):
+        Param("arm.backlash_rad", 0.0, 0.5, log=True)
+
+
+def test_parse_param_and_seeds():
+    assert parse_param("arm.damping_ratio=0.04:0.2:log") == Param("arm.damping_ratio", 0.04, 0.2, log=True)
+    assert parse_param("arm.backlash_rad=0:0.7") == Param("arm.backlash_rad", 0.0, 0.7)
+    assert parse_param("controller.stsmc.discretisation=explicit|implicit").choices == ("explicit", "implicit")
+    for bad in ("arm.backlash_rad", "arm.backlash_rad=0", "arm.backlash_rad=a:b", "x=1:2:cubic", "x=only|"):
+        with pytest.raises(ConfigError):
+            parse_param(bad)
+    assert parse_seeds("0-2,7") == (0, 1, 2, 7)
+    with pytest.raises(ConfigError):
+        parse_seeds("zero")
+
+
+def test_overrides_are_valid_set_lines():
+    k1 = override_text(Param("controller.stsmc.k1", 0.1, 10.0), 1.5)
+    backlash = override_text(Param("arm.backlash_rad", 0.0, 1.0), 0.3)
+    disc = override_text(Param("controller.stsmc.discretisation", choices=("explicit", "implicit")), "implicit")
+    assert (k1, backlash, disc) == ("controller.stsmc.k1=[1.5]", "arm.backlash_rad=0.3",
+                                    'controller.stsmc.discretisation="implicit"')
+    cfg = load_experiment_config((), [k1, backlash, disc])
+    assert cfg.controller.stsmc.k1 == (1.5,) and cfg.arm.backlash_rad == 0.3
+    assert cfg.controller.stsmc.discretisation == "implicit"
+    with pytest.raises(ConfigError, match="valid: .*backlash_rad"):
+        override_text(Param("arm.backlsh_rad", 0.0, 1.0), 0.3)
+
+
+def test_tiny_search_end_to_end(tmp_path: Path, capsys):
+    """Base + 1 random + 1 refinement trial on 4 s runs; the files agree with each other and with the paper."""
+    out = tmp_path / "cal"
+    rc = main(["calibrate", "--trials", "1", "--refine", "1", "--seeds", "0", "--duration", "4", "--workers", "1",
+               "--set", "trajectory.spiral_s=1.5", "--set", "protocol.transient_end_s=2",
+               "--param", "controller.stsmc.k1=1:2:log", "--param", "arm.backlash_rad=0:0.3",
+               "--out", str(out)])
+    assert rc == 0
+    with (out / "trials.csv").open() as fh:
+        trials = list(csv.DictReader(fh))
+    with (out / "runs.csv").open() as fh:
+        runs = list(csv.DictReader(fh))
+    assert [t["stage"] for t in trials] == ["base", "random", "refine"]
+    assert len(runs) == 3 * len(GAINS)
+    assert all(r["error"] == "" for r in runs)
+    # the base trial holds the config's values (default.toml: k1 = 1.45, backlash 0.26 - clipped into the box)
+    base_cfg = load_experiment_config()
+    assert float(trials[0]["controller.stsmc.k1"]) == pytest.approx(min(max(base_cfg.controller.stsmc.k1[0], 1), 2))
+    # each trial's score recomputed from its runs (one seed: the cell mean is the run's value)
+    for t in trials:
+        sim = {(r["gain"], p): float(r[f"{p}_mm"]) for r in runs if r["trial"] == t["trial"] for p in PHASES}
+        assert float(t["score"]) == pytest.approx(score(sim, PAPER), abs=1e-6)
+        for g in GAINS:
+            assert float(t[f"{g}_stable_mm"]) == pytest.approx(sim[(g, "stable")], abs=1e-4)
+    best = json.loads((out / "best.json").read_text())
+    assert best["score"] == pytest.approx(min(float(t["score"]) for t in trials), abs=1e-6)
+    assert set(best["cells_mm"]) == {f"{g}/{p}" for g in GAINS for p in PHASES}
+    # the printed --set lines load, and give the best trial's values
+    overrides = [line.removeprefix("--set ") for line in best["set"]]
+    cfg = load_experiment_config((), overrides)
+    assert cfg.controller.stsmc.k1[0] == pytest.approx(best["values"]["controller.stsmc.k1"], rel=1e-5)
+    assert cfg.arm.backlash_rad == pytest.approx(best["values"]["arm.backlash_rad"], rel=1e-5, abs=1e-9)
+    printed = capsys.readouterr().out
+    assert "[controller.stsmc]" in printed and "k1 = [" in printed and "--set arm.backlash_rad=" in printed
+    search = json.loads((out / "search.json").read_text())
+    assert search["seeds"] == [0] and len(search["space"]) == 2
+
+
+def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys):
+    assert main(["calibrate", "--param", "arm.nope=0:1", "--out", str(tmp_path)]) == 2
+    assert "unknown key 'nope'" in capsys.readouterr().err
+    assert main(["calibrate", "--trials", "-1", "--out", str(tmp_path)]) == 2
+
+
+def test_refinement_steps_stay_in_the_box_and_are_seeded():
+    space = (Param("a.b", 0.0, 1.0), Param("c.d", choices=("x", "y")))
+    u = np.array([0.95, 0.25])
+    assert np.array_equal(perturb(np.random.default_rng(3), space, u, 0.2),
+                          perturb(np.random.default_rng(3), space, u, 0.2))
+    rng = np.random.default_rng(4)
+    steps = np.array([perturb(rng, space, u, 0.5) for _ in range(200)])
+    assert steps.min() >= 0.0 and steps.max() <= 1.0
+    assert set(steps[:, 1]) <= {0.25, 0.75}  # a choice moves to a bin centre
+    assert 0.25 < np.mean(steps[:, 1] == 0.75) < 0.75  # switched with probability ~ step
