@@ -28,8 +28,10 @@ installed here): EC P-256 keys, SHA-256 signatures, X.509 v3 with the extensions
     python -m common.security router --listen tls/0.0.0.0:7447 --zenoh-config certs/router.json5
 
 ``certs`` writes ``ca.pem`` (+ ``ca.key``, keep it off the lab machines), ``<name>.pem``/``<name>.key``
-and ``<name>.json5`` for every service; a service runs with ``SOFTSMITH_ZENOH_CONFIG_FILE=certs/<name>.json5``
-and ``SOFTSMITH_ZENOH_CONNECT=tls/ROUTER:7447``. See ``docs/lab-deployment.md``.
+and ``<name>.json5`` for every service (each file also sets 16 transmission batches per priority,
+:func:`tx_queue_config`, unless ``--tx-queue-batches 0``); a service runs with
+``SOFTSMITH_ZENOH_CONFIG_FILE=certs/<name>.json5`` and ``SOFTSMITH_ZENOH_CONNECT=tls/ROUTER:7447``.
+See ``docs/lab-deployment.md``.
 """
 
 from __future__ import annotations
@@ -68,6 +70,10 @@ _CONTROL_MESSAGES = ("declare_subscriber", "declare_queryable", "query", "reply"
                      "declare_liveliness_subscriber", "liveliness_query")
 DEFAULT_DAYS = 365
 DEFAULT_HOSTS = ("127.0.0.1", "localhost")
+#: Zenoh's transmission priorities and the most batches a queue may have (a session refuses more)
+TX_PRIORITIES = ("control", "real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low",
+                 "background")
+MAX_TX_QUEUE_BATCHES = 16
 
 
 @dataclass(frozen=True)
@@ -217,6 +223,15 @@ def client_config(client: Credentials) -> dict[str, Any]:
     }
 
 
+def tx_queue_config(batches: int = MAX_TX_QUEUE_BATCHES) -> dict[str, Any]:
+    """Zenoh config entries giving every priority's transmission queue ``batches`` batches (Zenoh's
+    default is 2). Why more: ``experiments.launcher.TX_QUEUE_BATCHES`` (samples lost under CPU contention
+    with 2, none with 16; a put still never waits longer than Zenoh's 1 ms ``wait_before_drop``)."""
+    if isinstance(batches, bool) or not isinstance(batches, int) or not 1 <= batches <= MAX_TX_QUEUE_BATCHES:
+        raise ConfigError(f"transmission queue batches must be an integer 1-{MAX_TX_QUEUE_BATCHES}, got {batches!r}")
+    return {"transport": {"link": {"tx": {"queue": {"size": dict.fromkeys(TX_PRIORITIES, batches)}}}}}
+
+
 def write_config(path: str | Path, config: Mapping[str, Any]) -> Path:
     """Write a Zenoh config file (JSON, which is JSON5) for ``BusConfig.zenoh_config_file``."""
     path = Path(path)
@@ -251,19 +266,34 @@ class Deployment:
                 "SOFTSMITH_ZENOH_CONNECT": endpoint, "SOFTSMITH_ZENOH_MODE": "client"}
 
 
+def merge_config(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``extra`` merged in, table by table (``extra`` wins for a key both set to a value)."""
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = merge_config(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
 def make_deployment(directory: str | Path, robot: str = "sim0", *, hosts: Iterable[str] = DEFAULT_HOSTS,
-                    services: Sequence[str] = SERVICE_NAMES, days: int = DEFAULT_DAYS) -> Deployment:
+                    services: Sequence[str] = SERVICE_NAMES, days: int = DEFAULT_DAYS,
+                    extra_config: Mapping[str, Any] | None = None) -> Deployment:
     """CA, router and service certificates, the router's config (TLS + ACL) and one client config per
-    service, all in ``directory``. ``hosts``: the router's addresses (names or IPs) clients connect to."""
+    service, all in ``directory``. ``hosts``: the router's addresses (names or IPs) clients connect to.
+    ``extra_config``: Zenoh settings merged into every one of those files (e.g. transmission queues)."""
     d = Path(directory)
     hosts = tuple(hosts)
     ca = make_ca(d, days=days)
     creds = {ROUTER_NAME: issue(ca, ROUTER_NAME, hosts=hosts, days=days)}
     acl = access_control(robot, services=services)
-    files = {ROUTER_NAME: write_config(d / f"{ROUTER_NAME}.json5", router_config(creds[ROUTER_NAME], acl))}
+    extra = extra_config or {}
+    files = {ROUTER_NAME: write_config(d / f"{ROUTER_NAME}.json5",
+                                       merge_config(router_config(creds[ROUTER_NAME], acl), extra))}
     for name in services:
         creds[name] = issue(ca, name, hosts=(), days=days)
-        files[name] = write_config(d / f"{name}.json5", client_config(creds[name]))
+        files[name] = write_config(d / f"{name}.json5", merge_config(client_config(creds[name]), extra))
     return Deployment(d, robot, ca, creds, files)
 
 
@@ -287,6 +317,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                        help="an address clients use to reach the router (repeatable; "
                        "default 127.0.0.1 and localhost)")
     certs.add_argument("--days", type=int, default=DEFAULT_DAYS)
+    certs.add_argument("--tx-queue-batches", type=int, default=MAX_TX_QUEUE_BATCHES, metavar="N",
+                       help=f"transmission batches per priority in every config file (default "
+                       f"{MAX_TX_QUEUE_BATCHES}; 0: leave Zenoh's default of 2)")
     router = sub.add_parser("router", help="a Zenoh router with TLS and the access control of a config file")
     router.add_argument("--listen", action="append", required=True, metavar="tls/HOST:PORT")
     router.add_argument("--zenoh-config", required=True, metavar="FILE.json5")
@@ -295,7 +328,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         if args.command == "certs":
-            dep = make_deployment(args.out, args.robot, hosts=args.host or DEFAULT_HOSTS, days=args.days)
+            extra = tx_queue_config(args.tx_queue_batches) if args.tx_queue_batches else None
+            dep = make_deployment(args.out, args.robot, hosts=args.host or DEFAULT_HOSTS, days=args.days,
+                                  extra_config=extra)
             print(json.dumps({name: str(path) for name, path in dep.config_files.items()}, indent=2))
             return 0
         stop = threading.Event()

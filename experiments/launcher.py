@@ -20,6 +20,13 @@ in ``runs/<id>/devices.json``, stable links in ``runs/<id>/dev/``), and ``softsm
 the device services only. The run starts once both drivers report their device open. The tracker
 numbers its poses from 0 at the start, so the trace is rebuilt exactly as with the sim on the bus.
 
+``--secure`` runs the same stack with mutual TLS and the router's access control (:mod:`common.security`):
+a CA, one certificate per process (CN = its name) and one Zenoh config file per process are made in
+``runs/<id>/certs/``; the router listens on ``tls/127.0.0.1:PORT`` with the ACL (only the controller may
+publish ``servos/command``, only the sim or the servos service ``servos/applied``), and every service -
+the launcher's own session too - connects with its own identity (``SOFTSMITH_ZENOH_CONFIG_FILE``).
+A lockstep run gives the same trace as the unsecured one of the same seed.
+
 ``softsmith alive [SERVICE ...]`` (for healthchecks): exit 0 when the router answers and every named
 service's liveliness token is there, 1 otherwise.
 """
@@ -41,8 +48,16 @@ from typing import Any
 from tqdm import tqdm
 
 from common import messages as msg
-from common.bus import DEFAULT_ENDPOINT, ENV_CONNECT, BusConfig, ZenohBus
+from common.bus import DEFAULT_ENDPOINT, ENV_CONFIG_FILE, ENV_CONNECT, BusConfig, ZenohBus
 from common.errors import BusError, ConfigError, SoftsmithError
+from common.security import (
+    MAX_TX_QUEUE_BATCHES,
+    Deployment,
+    make_deployment,
+    secure_bus_config,
+    tx_queue_config,
+    write_config,
+)
 from common.topics import Topics
 from experiments.bus_trace import metrics_of, trace_from_messages
 from experiments.commands import _overrides, add_config_arguments, print_table
@@ -58,6 +73,22 @@ DEVICE_SECTIONS = ("servos", "tracker")
 DEVICE_DRIVERS = ("tracker", "servos")
 EMULATED_CONFIG = CONFIG_DIR / "emulated.toml"
 DEVICES_TIMEOUT_S = 60.0  # sim start-up (imports, arm reset) until its devices file is written
+#: Zenoh transmission-queue length of every process of a stack, the router's included, in batches per
+#: priority: Zenoh's maximum (its default is 2; 17 is refused when a session opens). Publishers use
+#: CongestionControl.DROP: a put that finds its queue full waits at most ``wait_before_drop`` (1 ms,
+#: left as is: that wait is the control loop's) and is then dropped - nothing here makes a put block
+#: longer. Measured with ``softsmith up`` (real time, 60 s, 3 CPU-bound processes beside it): with 2
+#: batches 8, 5 and 0 samples were lost on the way to the recorder, all on the express streams
+#: (``servos/command``, ``predictor/correction``; likely because an express sample takes a batch of its
+#: own, so a sender whose transmit thread is descheduled for a few ticks runs out of batches); with 16,
+#: 0, 0 and 0 (``python -m bench.recorder_loss``). Batches are allocated lazily: the memory is used only
+#: while a queue is backed up.
+TX_QUEUE_BATCHES = MAX_TX_QUEUE_BATCHES
+
+
+def stack_zenoh_config() -> dict[str, Any]:
+    """The Zenoh settings every process of a stack runs with (over its own; see :data:`TX_QUEUE_BATCHES`)."""
+    return tx_queue_config(TX_QUEUE_BATCHES)
 
 
 def free_port() -> int:
@@ -98,18 +129,42 @@ class Child:
 
 
 class Stack:
-    """The router and the service subprocesses of one run; ``stop()`` ends them all (idempotent)."""
+    """The router and the service subprocesses of one run; ``stop()`` ends them all (idempotent).
 
-    def __init__(self, run_dir: Path, port: int, robot: str) -> None:
+    With a ``deployment`` (:func:`common.security.make_deployment`) the router is the secured one on
+    ``tls/127.0.0.1:PORT`` and a child named after a party of the deployment gets that party's
+    identity (its Zenoh config file) in its environment.
+    """
+
+    def __init__(self, run_dir: Path, port: int, robot: str, *, deployment: Deployment | None = None) -> None:
         self.run_dir = run_dir
         self.port = port
         self.robot = robot
-        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.deployment = deployment
+        self.endpoint = f"{'tls' if deployment is not None else 'tcp'}/127.0.0.1:{port}"
         self.children: list[Child] = []
         (run_dir / "logs").mkdir(parents=True, exist_ok=True)
         self.env = dict(os.environ, SOFTSMITH_ZENOH_CONNECT=self.endpoint, SOFTSMITH_ZENOH_MODE="client",
                         PYTHONUNBUFFERED="1")
         self.env.pop("SOFTSMITH_ZENOH_LISTEN", None)
+        # the stack's transport settings; a secured stack has them in each party's own file
+        self.zenoh_config_file = ""
+        if deployment is None:
+            self.zenoh_config_file = str(write_config(run_dir / "zenoh.json5", stack_zenoh_config()))
+            self.env[ENV_CONFIG_FILE] = self.zenoh_config_file
+
+    def start_router(self) -> Child:
+        """The router on :attr:`endpoint` (with TLS and the access control when secured)."""
+        if self.deployment is None:
+            return self.start("router", ["router", "--listen", self.endpoint])
+        return self.start("router", ["router", "--listen", self.endpoint, "--zenoh-config",
+                                     str(self.deployment.config_files["router"])], module="common.security")
+
+    def bus_config(self) -> BusConfig:
+        """The launcher's own session: a client of the router (as ``launcher`` when secured)."""
+        if self.deployment is None:
+            return BusConfig(mode="client", connect=(self.endpoint,), zenoh_config_file=self.zenoh_config_file)
+        return secure_bus_config(self.deployment.config_files["launcher"], connect=[self.endpoint])
 
     def start(self, name: str, args: list[str], *, env: dict[str, str] | None = None,
               module: str = "common.cli") -> Child:
@@ -117,7 +172,10 @@ class Stack:
         overrides the stack's environment for this child only (e.g. its own TLS config file)."""
         argv = [sys.executable, "-m", module, *args]
         child = Child(name, argv, log_path=self.run_dir / "logs" / f"{name}.log")
-        child_env = dict(self.env, **env) if env else self.env
+        child_env = dict(self.env)
+        if self.deployment is not None and name in self.deployment.config_files and name != "router":
+            child_env.update(self.deployment.env(name, self.endpoint))
+        child_env.update(env or {})
         with child.log_path.open("ab") as log_file:  # append: a restarted child keeps its earlier log
             child.proc = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT, env=child_env,
                                           stdin=subprocess.DEVNULL)
@@ -174,6 +232,8 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--robot", default="sim0")
     parser.add_argument("--no-viz", action="store_true", help="do not start the Rerun viewer service")
+    parser.add_argument("--secure", action="store_true",
+                        help="mutual TLS and the router's access control (certificates made in the run folder)")
     parser.add_argument("--serve-viewer", action="store_true",
                         help="also serve the Rerun web viewer on 127.0.0.1 (the URL is in logs/viz.log)")
     parser.add_argument("--out", default="runs", help="parent folder of the run folder (default runs/)")
@@ -211,7 +271,14 @@ def up(args: argparse.Namespace) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     port = args.port or free_port()
     topics = Topics(args.robot)
-    stack = Stack(run_dir, port, args.robot)
+    secure = bool(getattr(args, "secure", False))
+    # a fresh CA per run: the keys live in the run folder (mode 0600) and are good for this run only
+    deployment = None
+    if secure:
+        deployment = make_deployment(run_dir / "certs", args.robot, hosts=("127.0.0.1",), days=2,
+                                     extra_config=stack_zenoh_config())
+        deployment.ca.private_key.unlink()  # every certificate of the run is made: nothing more may be signed
+    stack = Stack(run_dir, port, args.robot, deployment=deployment)
     out = sys.stderr if args.json else sys.stdout
     common_args = ["--robot", args.robot]
     for f in args.config:
@@ -221,7 +288,7 @@ def up(args: argparse.Namespace) -> int:
     clock = ["--lockstep"] if args.lockstep else []
     wall_start = time.monotonic()
     try:
-        stack.start("router", ["router", "--listen", stack.endpoint])
+        stack.start_router()
         if not wait_port(port, 20.0):
             stack.check_alive()
             raise BusError(f"the router did not open {stack.endpoint}")
@@ -246,7 +313,7 @@ def up(args: argparse.Namespace) -> int:
             services.append("viz")
         if pty:
             services += _start_device_drivers(stack, common_args, device_args, devices_file)
-        with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
+        with ZenohBus(stack.bus_config()) as bus:
             if pty:
                 _wait_devices_open(bus, stack, topics)
             protocol_s = _run_protocol(bus, stack, topics, services, run_id, n_ticks, out)
@@ -273,6 +340,7 @@ def up(args: argparse.Namespace) -> int:
             "duration_s": config.protocol.duration_s, "dt_s": dt_s, "delay_ticks": config.arm.delay_ticks,
             "transient_end_s": config.protocol.transient_end_s, "clock": "lockstep" if args.lockstep else "real time"}
     meta["devices"] = "pty" if pty else "bus"
+    meta["security"] = "tls+acl" if secure else "none"
     items = ((key, payload) for key, _t, payload in read_mcap(run_dir / "run.mcap"))
     trace = trace_from_messages(items, topics=topics, meta=meta, delay_ticks=config.arm.delay_ticks, dt_s=dt_s,
                                 allow_gaps=not args.lockstep)
@@ -285,6 +353,7 @@ def up(args: argparse.Namespace) -> int:
         "realtime": {
             "clock": meta["clock"],
             "devices": meta["devices"],
+            "security": meta["security"],
             "ticks": len(trace),
             "protocol_wall_s": round(protocol_s, 3),
             "ticks_per_s": round(len(trace) / protocol_s, 1) if protocol_s > 0 else None,
@@ -493,7 +562,9 @@ def alive(args: argparse.Namespace) -> int:
     """Exit 0 if a client session to the router opens and every named service is alive, else 1.
 
     Always a client, whatever SOFTSMITH_ZENOH_MODE says (the router's container checks the router
-    through its own listen endpoint); endpoints from ``--connect``, else SOFTSMITH_ZENOH_CONNECT.
+    through its own listen endpoint); endpoints from ``--connect``, else SOFTSMITH_ZENOH_CONNECT. In a TLS
+    deployment SOFTSMITH_ZENOH_CONFIG_FILE names the Zenoh config with the checking party's certificate
+    (the service's own file in its container); the endpoints are then ``tls/HOST:PORT``.
     """
     if not args.timeout > 0:
         raise ConfigError(f"--timeout must be > 0, got {args.timeout}")
@@ -501,7 +572,8 @@ def alive(args: argparse.Namespace) -> int:
     keys = [topics.alive(name) for name in args.services]
     env = os.environ.get(ENV_CONNECT, DEFAULT_ENDPOINT)
     connect = args.connect or [e.strip() for e in env.split(",") if e.strip()]
-    config = BusConfig(mode="client", connect=tuple(connect), connect_timeout_ms=int(args.timeout * 1000))
+    config = BusConfig(mode="client", connect=tuple(connect), connect_timeout_ms=int(args.timeout * 1000),
+                       zenoh_config_file=os.environ.get(ENV_CONFIG_FILE, "").strip())
     router = ", ".join(connect)
     try:
         with ZenohBus(config) as bus:

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common import cli
 from common import messages as msg
-from common.bus import BusConfig, ZenohBus, check_endpoint, zenoh_config
+from common.bus import ENV_CONFIG_FILE, ENV_CONNECT, BusConfig, ZenohBus, check_endpoint, zenoh_config
 from common.errors import BusError, ConfigError
 from common.security import (
     PROTECTED_STREAMS,
@@ -200,6 +201,30 @@ def test_a_known_ca_but_unknown_name_may_do_nothing(deployment):
                 break
         assert received >= 50
         assert poses.drain() == [] and overheard.drain() == []
+
+
+def test_alive_takes_its_certificate_from_the_environment(deployment, monkeypatch, tmp_path, capsys):
+    """``softsmith alive`` (the containers' healthcheck) in a TLS deployment: the endpoint and the
+    checking party's Zenoh config file (its certificate) come from SOFTSMITH_ZENOH_CONNECT and
+    SOFTSMITH_ZENOH_CONFIG_FILE, as for the services."""
+    dep, endpoint = deployment
+    monkeypatch.setenv(ENV_CONNECT, endpoint)
+    monkeypatch.delenv(ENV_CONFIG_FILE, raising=False)
+    assert cli.main(["alive", "--robot", ROBOT]) == 2  # a tls endpoint without certificates: a config error
+    assert "zenoh_config_file" in capsys.readouterr().err
+    monkeypatch.setenv(ENV_CONFIG_FILE, str(dep.config_files["servos"]))
+    assert cli.main(["alive", "--robot", ROBOT]) == 0  # the router answers over mutual TLS
+    with session(dep, endpoint, "servos") as servos:
+        token = servos.liveliness_token(T.alive("servos"))
+        assert cli.main(["alive", "--robot", ROBOT, "servos"]) == 0
+        assert cli.main(["alive", "--robot", ROBOT, "--timeout", "0.3", "servos", "tracker"]) == 1
+        assert "not alive: tracker" in capsys.readouterr().out
+        token.close()
+    # the CA but no client certificate: the router refuses the session
+    ca_only = {"transport": {"link": {"tls": {"root_ca_certificate": str(dep.ca.certificate)}}}}
+    monkeypatch.setenv(ENV_CONFIG_FILE, str(write_config(tmp_path / "anon.json5", ca_only)))
+    assert cli.main(["alive", "--robot", ROBOT, "--timeout", "1"]) == 1
+    assert "does not answer" in capsys.readouterr().out
 
 
 def test_acl_and_endpoint_checks():

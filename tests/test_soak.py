@@ -1,5 +1,9 @@
 """Soak: ``softsmith up`` for 10 minutes of real time (router, sim, predictor, controller, recorder, viz).
 
+The stack runs with the launcher's transport settings (``experiments.launcher.stack_zenoh_config``: 16
+transmission batches per priority instead of Zenoh's 2), and the viewer without the RRD footer whose
+chunk manifest grew it by ~8 MB/min (``services.viz.service``).
+
 Checks that the recorder lost no message - per key, what each service says it published (its
 ``published`` status counters, queried by the launcher after the run) equals what the recorder wrote -
 and that no service's memory grows: the resident set (``VmRSS`` in ``/proc/<pid>/status``) sampled every
@@ -114,7 +118,10 @@ def test_soak_records_everything_and_memory_stays_flat(tmp_path):
         growth = float(mb[-1] - mb[0])
         grown[name] = growth
         report.append(f"{name} {mb[0]:.1f} -> {mb[-1]:.1f} MB ({growth:+.2f} MB, {slope:+.3f} MB/min)")
-    print(f"\nsoak {DURATION_S:.0f} s: {ticks} ticks, {sum(published.values())} messages published, "
+    per_key = "\n".join(f"  {k.split('/', 2)[-1]:<24} published {n:>7}  recorded {recorded.get(k, 0):>7}"
+                         for k, n in sorted(published.items()))
+    print(f"\nper key:\n{per_key}")
+    print(f"soak {DURATION_S:.0f} s: {ticks} ticks, {sum(published.values())} messages published, "
           f"{sum(recorded.values())} recorded; late commands {summary['realtime']['late_commands']}, "
           f"modes {summary['realtime']['correction_modes']}\nRSS from {WARM_S:.0f} s to the end: "
           + "; ".join(report))

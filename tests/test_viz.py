@@ -43,6 +43,9 @@ from services.viz.blueprint import make_blueprint
 from services.viz.logging import RunLogger
 from services.viz.service import VizParams, WebViewer, loopback_port, run_viz
 
+# the service writes no RRD footer by default (see services.viz.service); reading such a file is expected
+pytestmark = pytest.mark.filterwarnings("ignore:RRD file has no footer")
+
 ROOT = Path(__file__).resolve().parents[1]
 D = 7
 DT = 0.02
@@ -355,6 +358,19 @@ def test_blueprint_is_in_the_file(live_run):
     assert len(RrdReader(live_run["rrd"]).blueprints()) == 1
 
 
+def test_the_live_file_has_no_footer_unless_asked(live_run, tmp_path):
+    """By default the service's .rrd has no footer (its chunk manifest is what grew a long-running
+    service's memory; see services.viz.service), and is read back whole all the same (the other
+    live_run tests); ``rrd_footer=True`` writes one."""
+    assert not rr.bindings.check_for_rrd_footer(str(live_run["rrd"]))
+    rrd = tmp_path / "footer.rrd"
+    thread, stop, result = start_viz(MemoryBus(), VizParams(rrd_path=str(rrd), rrd_footer=True))
+    stop_viz(thread, stop, result)
+    assert rr.bindings.check_for_rrd_footer(str(rrd))
+    for ok in ("64MiB", "1GB", "5%", "512KiB"):
+        assert VizParams(server_memory_limit=ok).server_memory_limit == ok
+
+
 # ---------------------------------------------------------------------------------------------------
 # RunLogger alone
 
@@ -497,6 +513,12 @@ def test_params_validation():
         {"history_ticks": 7},
         {"serve_grpc": "yes"},
         {"grpc_port": True},
+        {"rrd_footer": 1},
+        {"server_memory_limit": "abc"},  # rerun itself would silently fall back to its 1 GiB default
+        {"server_memory_limit": "0MiB"},
+        {"server_memory_limit": "256 MiB"},
+        {"server_memory_limit": "1.5GiB"},
+        {"server_memory_limit": 256},
     ):
         with pytest.raises(ConfigError):
             VizParams(**bad)

@@ -4,7 +4,16 @@ publishes a recording again.
 The recorder drains a FIFO subscription from its own loop (no work on Zenoh threads) and writes each
 sample with its arrival time as log time; its status (``recorder/config`` query) reports how many
 messages it wrote, per key, so the launcher can wait until everything published has been recorded
-before it stops the run. Replay publishes the messages in order on their own key expressions, paced by
+before it stops the run.
+
+Where a message could be lost on its way here: not in the recorder's FIFO (65 536 samples, emptied on
+every pass of the loop, at most 10 ms apart; a full Zenoh FIFO would block the session's receive thread,
+not drop), but in a sender's transmission queue - the publisher's, or the router's towards the recorder -
+which drops a sample (``CongestionControl.DROP``) when it has no free batch for 1 ms. ``softsmith up``
+runs every process with 16 batches per priority instead of Zenoh's 2 for that reason
+(``experiments.launcher.TX_QUEUE_BATCHES``; docs/lab-deployment.md has the measurements).
+
+Replay publishes the messages in order on their own key expressions, paced by
 their log times divided by ``--speed`` (0 = as fast as possible).
 """
 

@@ -11,12 +11,26 @@ token ``viz/alive`` (last, so "alive" means "ready") and answers ``viz/config`` 
 parameters, counters and viewer URLs as JSON (read-only: a query with a payload gets an error reply).
 
 Sinks: a ``FileSink`` when ``rrd_path`` is set; with ``serve_grpc`` a ``GrpcServerSink`` bound to
-127.0.0.1 and a web viewer on 127.0.0.1. The web viewer is the ``rerun`` binary of the rerun-sdk wheel
-run as ``rerun --serve-web --bind 127.0.0.1 <grpc url>`` (it only serves the viewer's HTML/Wasm and
-opens no window), because ``rr.serve_web_viewer`` in 0.41 binds every interface and has no bind
-parameter (rerun issue #5882). It is started with ``subprocess`` (fork+exec without running Python
-in the child, which does not disturb an open Zenoh session). On stop the recording is flushed and
-disconnected (the .rrd footer is written) and the web viewer is terminated.
+127.0.0.1 and a web viewer on 127.0.0.1.
+
+Memory stays bounded for a service that runs for hours (what the 10-minute soak checks):
+
+- the file sink writes **no RRD footer** unless ``rrd_footer`` is set. Rerun 0.41's footer is a manifest
+  of every chunk, which the sink keeps in memory until the file is closed; at 50 Hz the SDK's
+  micro-batcher cuts ~130 chunks/s of this stream (about one per entity and 200 ms flush), and that manifest
+  grew the process by 8.8 MB/min (RunLogger with a recorded run's messages, paced at 50 Hz) and 7.8 MB/min
+  (pure rerun, ``bench/viz_memory.py``); flat without the footer.
+  The file is still a valid recording (``rerun`` and ``RrdReader.stream()`` read it; ``rerun rrd
+  optimize run.rrd -o out.rrd`` compacts it and adds the footer afterwards);
+- the gRPC server keeps at most ``server_memory_limit`` of history for viewers that connect late
+  (rerun's default is 1 GiB; the oldest data goes first, static data stays).
+
+The web viewer is the ``rerun`` binary of the rerun-sdk wheel run as ``rerun --serve-web --bind
+127.0.0.1 <grpc url>`` (it only serves the viewer's HTML/Wasm and opens no window), because
+``rr.serve_web_viewer`` in 0.41 binds every interface and has no bind parameter (rerun issue #5882).
+It is started with ``subprocess`` (fork+exec without running Python in the child, which does not
+disturb an open Zenoh session). On stop the recording is flushed and disconnected (the file is
+complete; its footer too, with ``rrd_footer``) and the web viewer is terminated.
 """
 
 from __future__ import annotations
@@ -26,6 +40,7 @@ import dataclasses
 import importlib.util
 import json
 import logging
+import re
 import signal
 import socket
 import subprocess
@@ -59,20 +74,27 @@ SERVE_TIMEOUT_S = 15.0
 UNKNOWN_KEY = "unknown_key"  # a key under the robot's namespace that is not a data stream
 WRONG_TOPIC = "wrong_topic"  # a valid message on a key that carries another type
 UNLOGGABLE = "unloggable"  # RunLogger refused it (no entity for the type)
+#: a memory size as rerun parses it: a positive amount with a unit, or a percentage of the RAM
+_MEMORY_LIMIT_RE = re.compile(r"[1-9][0-9]*(?:[KMGT]i?B|B|%)")
 
 
 @dataclass(frozen=True)
 class VizParams:
     """Viewer service parameters.
 
-    ``rrd_path``: write the recording there ("" = no file). ``serve_grpc``: also serve it live on
-    127.0.0.1 (gRPC on ``grpc_port``, web viewer on ``web_port``; 0 = a free port, reported in the log
-    and the config query). ``dt_s`` maps ticks to the time timeline, ``delay_ticks`` is D (modelling
-    error), ``queue_capacity`` bounds the receive queue, ``history_ticks`` the pairing buffers.
+    ``rrd_path``: write the recording there ("" = no file); ``rrd_footer``: end the file with Rerun's
+    chunk manifest (faster random access, but memory grows with every chunk until the file is closed:
+    for short runs only). ``serve_grpc``: also serve it live on 127.0.0.1 (gRPC on ``grpc_port``, web
+    viewer on ``web_port``; 0 = a free port, reported in the log and the config query), keeping at most
+    ``server_memory_limit`` (e.g. "256MiB", "5%" of the RAM) for viewers that connect late. ``dt_s``
+    maps ticks to the time timeline, ``delay_ticks`` is D (modelling error), ``queue_capacity`` bounds
+    the receive queue, ``history_ticks`` the pairing buffers.
     """
 
     rrd_path: str = ""
+    rrd_footer: bool = False
     serve_grpc: bool = False
+    server_memory_limit: str = "256MiB"
     grpc_port: int = 0
     web_port: int = 0
     robot: str = "sim0"
@@ -84,8 +106,13 @@ class VizParams:
     def __post_init__(self) -> None:
         if not isinstance(self.rrd_path, str):
             raise ConfigError(f"viz.rrd_path must be a string, got {self.rrd_path!r}")
-        if not isinstance(self.serve_grpc, bool):
-            raise ConfigError(f"viz.serve_grpc must be true/false, got {self.serve_grpc!r}")
+        for name in ("rrd_footer", "serve_grpc"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"viz.{name} must be true/false, got {getattr(self, name)!r}")
+        # rerun accepts any string here and silently falls back to its default: check it ourselves
+        if not isinstance(self.server_memory_limit, str) or not _MEMORY_LIMIT_RE.fullmatch(self.server_memory_limit):
+            raise ConfigError(f"viz.server_memory_limit must be like '256MiB', '1GB' or '5%', "
+                              f"got {self.server_memory_limit!r}")
         for name in ("grpc_port", "web_port"):
             port = getattr(self, name)
             if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
@@ -298,12 +325,14 @@ def run_viz(bus: Bus, params: VizParams, stop: threading.Event) -> VizCounters:
         if params.rrd_path:
             path = Path(params.rrd_path)
             path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(path))
+            sinks.append(rr.FileSink(path, write_footer=params.rrd_footer))
             state.urls["rrd"] = str(path)
         grpc_port = 0
         if params.serve_grpc:
             grpc_port = loopback_port(params.grpc_port)
-            server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=grpc_port)
+            server = rr.GrpcServerSink(
+                bind_ip=LOOPBACK, port=grpc_port, server_memory_limit=params.server_memory_limit
+            )
             sinks.append(server)
             state.urls["grpc"] = server.uri
         recording.set_sinks(*sinks, default_blueprint=make_blueprint())
@@ -360,6 +389,11 @@ def add_viz_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``softsmith viz``."""
     parser.add_argument("--rrd", default="", metavar="FILE", help="write the recording to this .rrd file")
     parser.add_argument(
+        "--rrd-footer",
+        action="store_true",
+        help="end the .rrd with rerun's chunk manifest (memory grows with the run: short runs only)",
+    )
+    parser.add_argument(
         "--serve", action="store_true", help=f"serve a live web viewer (and its gRPC server) on {LOOPBACK}"
     )
     parser.add_argument(
@@ -367,6 +401,12 @@ def add_viz_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--web-port", type=int, default=0, metavar="N", help="web viewer port (default: a free one)"
+    )
+    parser.add_argument(
+        "--server-memory-limit",
+        default=VizParams.server_memory_limit,
+        metavar="SIZE",
+        help=f"--serve: history kept for late viewers (default {VizParams.server_memory_limit})",
     )
     parser.add_argument("--robot", default="sim0", metavar="NAME", help="robot namespace (default sim0)")
     parser.add_argument("--dt", type=float, default=0.02, metavar="S", help="tick period in s (default 0.02)")
@@ -384,7 +424,9 @@ def viz(args: argparse.Namespace) -> int:
     """``softsmith viz``: run the viewer service until SIGINT/SIGTERM."""
     params = VizParams(
         rrd_path=args.rrd,
+        rrd_footer=args.rrd_footer,
         serve_grpc=args.serve,
+        server_memory_limit=args.server_memory_limit,
         grpc_port=args.grpc_port,
         web_port=args.web_port,
         robot=args.robot,

@@ -1,0 +1,68 @@
+"""``softsmith up --secure``: the whole stack over mutual TLS with the router's access control gives, in
+lockstep, exactly the run of the unsecured stack of the same seed (the oracle: lockstep is deterministic,
+so security may change nothing but the transport).
+
+The two runs go concurrently (lockstep does not depend on the load), so the test costs about one run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from experiments.trace import Trace
+
+DURATION_S = 5.0
+SEED = 4
+ARRAYS = ("pose", "reference", "command_rad", "applied_rad", "predicted_pose", "correction")
+
+
+def _start(out: Path, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "common.cli", "up", "--lockstep", "--method", "ldn3", "--gain", "high",
+           "--seed", str(SEED), "--duration", str(DURATION_S), "--out", str(out), "--json", *extra]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SOFTSMITH_ZENOH")}
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _finish(proc: subprocess.Popen) -> dict:
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 0, stderr[-3000:]
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+def test_secured_lockstep_run_equals_the_unsecured_one(tmp_path):
+    procs = {"plain": _start(tmp_path / "plain"), "secure": _start(tmp_path / "secure", "--secure")}
+    summaries = {name: _finish(p) for name, p in procs.items()}
+    plain, secure = summaries["plain"], summaries["secure"]
+    assert plain["realtime"]["security"] == "none" and secure["realtime"]["security"] == "tls+acl"
+
+    # secured for real: the TLS router with the ACL file, every service with its own identity
+    run_dir = Path(secure["run_dir"])
+    services = {s["name"]: s for s in json.loads((run_dir / "services.json").read_text())}
+    assert set(services) == {"router", "sim", "predictor", "controller", "recorder", "viz"}
+    router_argv = services["router"]["argv"]
+    assert router_argv[2] == "common.security" and router_argv[router_argv.index("--listen") + 1].startswith("tls/")
+    acl = json.loads((run_dir / "certs" / "router.json5").read_text())["access_control"]
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    for name in services:
+        assert (run_dir / "certs" / f"{name}.pem").exists()
+        if name != "router":  # each client's file names its own certificate
+            tls = json.loads((run_dir / "certs" / f"{name}.json5").read_text())["transport"]["link"]["tls"]
+            assert tls["connect_certificate"] == str(run_dir / "certs" / f"{name}.pem")
+    assert not (run_dir / "certs" / "ca.key").exists()  # nothing more can be signed with the run's CA
+    assert all(s["exit_code"] == 0 for s in services.values()), {n: s["exit_code"] for n, s in services.items()}
+
+    # the same run, tick for tick
+    a, b = (Trace.load(Path(s["run_dir"]) / "trace.npz") for s in (plain, secure))
+    assert len(a) == len(b) == int(DURATION_S / 0.02)
+    for name in ARRAYS:
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert secure["tracking_rms_mm"] == plain["tracking_rms_mm"]
+    assert secure["realtime"]["correction_modes"] == plain["realtime"]["correction_modes"]
+    assert secure["realtime"]["correction_modes"]["fresh"] == len(b)  # the predictor's corrections got through
+    assert secure["realtime"]["recorded_messages"] == plain["realtime"]["recorded_messages"]
