@@ -15,8 +15,9 @@ Idle waiting is event-driven: a pass that did nothing sleeps in :meth:`Bus.wait_
 sample arrives on any of the service's subscriptions, or until its ``idle_wait_s`` deadline
 (:data:`DEFAULT_IDLE_WAIT_S` for a service that gives none; never longer than :data:`MAX_IDLE_WAIT_S`,
 so config/status queries are answered within it). The loop used to poll every 0.2 ms instead: each
-idle service then burned ~9 % of a core (controller and predictor measured idle, 2-core VM), eight
-of them half a core, and that contention was in every real-time latency.
+idle service then burned ~9 % of a core (controller and predictor measured idle, 2-core VM; now ~1 %),
+a stack of eight half a core. The pose -> command latency stayed the same within noise
+(``bench/bench_loop.py``: it is dominated by Zenoh's one-way transit, ~0.7 ms per hop on this VM).
 
 A ``get`` with a payload on the config queryable is a write: the payload (a JSON object) goes to the
 service's ``configure(changes)`` if it has one (runtime switches such as the sim's fault injection),
