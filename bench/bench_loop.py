@@ -45,16 +45,16 @@ def _latency(path: str) -> np.ndarray:
         try:
             stack.start("router", ["router", "--listen", stack.endpoint])
             assert wait_port(port, 20)
-            names = ["controller"]
             ctl = ["controller", "--robot", "bench", "--gain", "medium"]
             if path == "echo":
                 names = ["echo"]
                 stack.start("echo", ["--robot", "bench"], module="bench.echo_service")
             elif path == "predictor":
+                names = ["controller", "predictor"]
                 stack.start("predictor", ["predictor", "--robot", "bench", "--method", "ldn3"])
-                names.append("predictor")
                 stack.start("controller", ctl)
             else:
+                names = ["controller"]
                 stack.start("controller", [*ctl, "--baseline"])
             topics = Topics("bench")
             with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:

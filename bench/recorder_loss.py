@@ -53,13 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         print(out.getvalue(), file=sys.stderr)
         return rc
     summary = json.loads(out.getvalue().strip().splitlines()[-1])
-    services = json.loads((Path(summary["run_dir"]) / "services.json").read_text())
-    status = {s["name"]: s["status"] for s in services}
-    recorded = status["recorder"]["per_key"]
-    published: dict[str, int] = {}
-    for name in ("sim", "predictor", "controller"):
-        for key, n in status[name]["published"].items():
-            published[key] = published.get(key, 0) + n
+    published, recorded, status = launcher.message_counts(Path(summary["run_dir"]))
     lost = {key.split("/", 2)[-1]: n - recorded.get(key, 0) for key, n in published.items()
             if n != recorded.get(key, 0) and not key.endswith("/launcher/run")}
     print(json.dumps({

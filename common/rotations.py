@@ -76,8 +76,9 @@ def rotvec_to_quat(rotvec_rad: ArrayLike) -> np.ndarray:
         th = math.sqrt(rx * rx + ry * ry + rz * rz)
         th2 = th * th
         k = 0.5 - th2 / 48.0 + th2 * th2 / 3840.0 if th < _SMALL_ANGLE_RAD else math.sin(th / 2.0) / th
-        sign = -1.0 if math.cos(th / 2.0) < 0.0 else 1.0
-        return np.array([sign * k * rx, sign * k * ry, sign * k * rz, sign * math.cos(th / 2.0)])
+        w = math.cos(th / 2.0)
+        sign = -1.0 if w < 0.0 else 1.0
+        return np.array([sign * k * rx, sign * k * ry, sign * k * rz, sign * w])
     theta = np.linalg.norm(r, axis=-1, keepdims=True)
     small = theta < _SMALL_ANGLE_RAD
     theta2 = theta * theta

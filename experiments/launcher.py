@@ -544,6 +544,23 @@ def _write_services(run_dir: Path, stack: Stack) -> None:
     (run_dir / "services.json").write_text(json.dumps([c.record() for c in stack.children], indent=2))
 
 
+#: the services whose ``published`` counters cover every stream the recorder should have
+PUBLISHING_SERVICES = ("sim", "predictor", "controller")
+
+
+def message_counts(run_dir: Path) -> tuple[dict[str, int], dict[str, int], dict[str, dict[str, Any]]]:
+    """From a finished run's ``services.json`` (the sim on the bus, ``--devices bus``): messages published
+    per key (the sim's, predictor's and controller's counters summed), recorded per key (the recorder's),
+    and every service's final status."""
+    services = json.loads((Path(run_dir) / "services.json").read_text())
+    status = {s["name"]: s["status"] for s in services}
+    published: dict[str, int] = {}
+    for name in PUBLISHING_SERVICES:
+        for key, n in status[name]["published"].items():
+            published[key] = published.get(key, 0) + n
+    return published, status["recorder"]["per_key"], status
+
+
 # ---------------------------------------------------------------------------------------------------
 # ``softsmith alive``: the healthcheck
 

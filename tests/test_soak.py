@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from experiments.launcher import message_counts
+
 DURATION_S = float(os.environ.get("SOFTSMITH_SOAK_S", "600"))
 WARM_S = min(60.0, DURATION_S / 3)  # RSS baseline: this far into the run
 SAMPLE_S = 10.0
@@ -92,15 +94,8 @@ def test_soak_records_everything_and_memory_stays_flat(tmp_path):
             proc.kill()
     assert proc.returncode == 0, stderr[-3000:]
     summary = json.loads(stdout.strip().splitlines()[-1])
-    services = json.loads((Path(summary["run_dir"]) / "services.json").read_text())
-    status = {s["name"]: s["status"] for s in services}
-
     # no message lost: per key, published (by its one publisher) == recorded
-    recorded = status["recorder"]["per_key"]
-    published: dict[str, int] = {}
-    for name in ("sim", "predictor", "controller"):
-        for key, n in status[name]["published"].items():
-            published[key] = published.get(key, 0) + n
+    published, recorded, status = message_counts(Path(summary["run_dir"]))
     run_key = next(k for k in published if k.endswith("/launcher/run"))
     lost = {k: n - recorded.get(k, 0) for k, n in published.items()
             if k != run_key and n != recorded.get(k, 0)}

@@ -231,7 +231,7 @@ class ControllerService:
             verdict = self._judge(c)
             return (verdict, c.delta_pose) if verdict == "fresh" else (verdict, None)
         alive = self._bus.wait_alive([self._predictor_alive_key], 0.0)
-        wait = LOCKSTEP_WAIT_S if self.lockstep else self.service_params.correction_wait_s
+        wait = self._correction_wait_s
         # In lockstep the wait is the only guard (services built without liveliness tokens still work).
         if (alive or self.lockstep) and now_s - self._pending_since_s < wait:
             return None
@@ -242,6 +242,11 @@ class ControllerService:
         if not alive:
             self.fallback_absent += 1
         return "none", None
+
+    @property
+    def _correction_wait_s(self) -> float:
+        """How long a pose waits for its correction (see the module docstring)."""
+        return LOCKSTEP_WAIT_S if self.lockstep else self.service_params.correction_wait_s
 
     def _judge(self, c: msg.Correction) -> str:
         """'fresh' if the correction may be used, else why not ('unhealthy' or 'uncertain')."""
@@ -325,8 +330,7 @@ class ControllerService:
         """Idle sleep (``common.service.serve``): to the end of the wait for a pending pose's correction,
         else to the tracker watchdog's deadline (an arriving sample wakes the loop at once)."""
         if self._pending and self.use_predictor:
-            wait = LOCKSTEP_WAIT_S if self.lockstep else self.service_params.correction_wait_s
-            return self._pending_since_s + wait - now_s
+            return self._pending_since_s + self._correction_wait_s - now_s
         if self.lockstep or self._last_pose_s is None or self.tracker_stale or self.run_over:
             return math.inf
         return self._last_pose_s + self.service_params.tracker_timeout_s - now_s
