@@ -23,6 +23,7 @@ from common.topics import Topics
 
 class EchoService:
     name = "echo"
+    poll_on_arrival = True  # passes run on Zenoh's receive thread (common.service, "Passes on arrival")
     finished = False
 
     def __init__(self, bus: Bus, topics: Topics) -> None:

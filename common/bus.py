@@ -3,17 +3,18 @@
 Services see only :class:`Bus` (payloads are ``bytes``; :mod:`common.messages` encodes them)::
 
     bus.publisher(key, express=False) -> Publisher      .put(payload)  .wait_matched(timeout_s)
-    bus.latest(key)                   -> Latest         .take() -> bytes|None (non-blocking)
+    bus.latest(key, wake=True)        -> Latest         .take() -> bytes|None (non-blocking)
                                                         .wait(timeout_s) -> bytes|None
-    bus.queue(key, capacity)          -> Queue          .drain() -> [(key, bytes)]  .wait(timeout_s)
+    bus.queue(key, capacity, wake=True) -> Queue        .drain() -> [(key, bytes)]  .wait(timeout_s)
     bus.liveliness_token(key)         -> Token          (key = topics.alive(service))
     bus.alive(key) -> bool            bus.wait_alive(keys, timeout_s) -> bool
     bus.queryable(key, handler)       -> Queryable      handler(payload|None) -> bytes, run by
     bus.poll_queries() -> int                           poll_queries() from the service's own loop
     bus.query(key, payload, timeout_s) -> PendingQuery  .result() -> bytes|None
     bus.get(key, payload, timeout_s)   -> bytes|None    (= query(...).result())
-    bus.wait_activity(timeout_s) -> bool                sleep until any latest/queue of the session
-                                                        receives (the service loop's idle wait)
+    bus.wait_activity(timeout_s) -> bool                sleep until any waking latest/queue of the
+                                                        session receives (the service loop's idle wait)
+    bus.set_arrival_handler(fn | None)                  fn() -> bool run on arrival (Zenoh only, below)
     bus.close()                                         (also a context manager)
 
 Semantics (both implementations):
@@ -30,6 +31,18 @@ Semantics (both implementations):
   ``wait_matched`` poll with a backoff from 50 us to :data:`POLL_MAX_S`. Measured with
   ``bench/bench_bus.py`` (raw and wrapper interleaved): the round trip is 1.6-1.8x raw zenoh's
   blocking ``recv()`` at p50, about +150 us, mostly the Python-side wake-up; polling was 2.5-4.9x.
+- ``wake=False`` declares the channel without the callback subscriber: no per-sample work on Zenoh's
+  receive thread and no wake-up of the service loop; the samples are taken when the loop passes anyway
+  (another subscription woke it, or its ``idle_wait_s`` deadline), and ``wait`` polls. For streams
+  nobody waits on: the recorder's (it writes in batches every few ms), the applied command beside the
+  pose that follows it. Measured in lockstep (``softsmith up --lockstep``, recorder on): the recorder
+  alone without wake-ups took the stack from ~300 to ~370 ticks/s.
+- ``set_arrival_handler(fn)`` (ZenohBus): the wake-up callback of a waking subscription also calls
+  ``fn()`` on Zenoh's receive thread, and sets the activity flag only when ``fn`` returns True. This is
+  the one exception to "no user code on a Zenoh thread": :func:`common.service.serve` uses it to run a
+  hot-path service's pass right where the sample arrives (see there why and what it guards).
+  :class:`MemoryBus` stores the handler and never calls it (its delivery runs in the publisher's
+  thread, where running the subscriber's pass would re-enter the publisher).
 - Always ``drain`` a queue: a full ``FifoChannel`` blocks the session's receive thread, which
   stalls every subscription of that session (reproduced), not just the full one.
 - ``wait_matched`` says a matching subscriber is declared; samples put in the first moments after
@@ -415,12 +428,14 @@ class Bus(ABC):
         """Declare a publisher on the concrete key ``key``."""
 
     @abstractmethod
-    def latest(self, key: str) -> Latest:
-        """Subscribe to ``key`` keeping only the newest sample."""
+    def latest(self, key: str, *, wake: bool = True) -> Latest:
+        """Subscribe to ``key`` keeping only the newest sample; ``wake``: a sample ends
+        :meth:`wait_activity` (see the module docstring)."""
 
     @abstractmethod
-    def queue(self, key: str, capacity: int) -> Queue:
-        """Subscribe to ``key`` keeping up to ``capacity`` samples in order."""
+    def queue(self, key: str, capacity: int, *, wake: bool = True) -> Queue:
+        """Subscribe to ``key`` keeping up to ``capacity`` samples in order; ``wake`` as for
+        :meth:`latest`."""
 
     @abstractmethod
     def liveliness_token(self, key: str) -> Token:
@@ -458,6 +473,10 @@ class Bus(ABC):
         fired = self._activity.wait(max(0.0, timeout_s))
         self._activity.clear()
         return fired
+
+    def set_arrival_handler(self, handler: Callable[[], bool] | None) -> None:
+        """Install (or with None remove) the arrival handler (module docstring); ZenohBus calls it."""
+        self._arrival_handler = handler
 
     @abstractmethod
     def close(self) -> None:
@@ -553,7 +572,8 @@ class _ZenohPublisher(Publisher):
 class _Wakeup:
     """A second subscriber on the same key whose only job is to set an Event, so a waiting thread
     wakes when a sample arrives instead of polling. The data itself stays in the channel; the
-    callback runs no user code, calls no Zenoh API and does not block.
+    callback calls no Zenoh API and does not block, and runs no user code except the bus's arrival
+    handler, if one is installed (``Bus.set_arrival_handler``; it must not block or raise).
 
     It runs directly on Zenoh's receive thread (``indirect=False``): the default indirect callback
     runs on a Python thread that keeps the interpreter from exiting when a session is left open
@@ -565,6 +585,7 @@ class _Wakeup:
 
     def __init__(self, bus: ZenohBus, key: str):
         self.event = threading.Event()
+        self._bus = bus
         self._activity = bus._activity
         self._sub = bus._call(
             f"subscribe {key}",
@@ -575,7 +596,9 @@ class _Wakeup:
 
     def _notify(self, _sample: Any) -> None:
         self.event.set()
-        self._activity.set()
+        handler = self._bus._arrival_handler
+        if handler is None or handler():
+            self._activity.set()
 
     def wait(self, fn: Callable[[], Any], timeout_s: float) -> Any:
         """Call ``fn`` until it returns non-None, sleeping on the event in between, up to ``timeout_s``."""
@@ -610,13 +633,14 @@ class _Wakeup:
 
 
 class _ZenohLatest(Latest):
-    def __init__(self, bus: ZenohBus, key: str):
+    def __init__(self, bus: ZenohBus, key: str, wake: bool = True):
         self.key = key
         self._bus = bus
         self._sub = bus._call(
             f"subscribe {key}", bus._session.declare_subscriber, key, zenoh.handlers.RingChannel(1)
         )
-        self._wakeup = _Wakeup(bus, key)  # declared after the channel: see _Wakeup._after_wakeup
+        # declared after the channel: see _Wakeup._after_wakeup
+        self._wakeup = _Wakeup(bus, key) if wake else None
 
     def take(self) -> bytes | None:
         sample = self._bus._call(f"receive on {self.key}", self._sub.try_recv)
@@ -625,15 +649,18 @@ class _ZenohLatest(Latest):
         return sample.payload.to_bytes()
 
     def wait(self, timeout_s: float) -> bytes | None:
+        if self._wakeup is None:
+            return _poll(self.take, timeout_s)
         return self._wakeup.wait(self.take, timeout_s)
 
     def close(self) -> None:
-        self._bus._undeclare(self._wakeup)
+        if self._wakeup is not None:
+            self._bus._undeclare(self._wakeup)
         self._bus._undeclare(self._sub, self)
 
 
 class _ZenohQueue(Queue):
-    def __init__(self, bus: ZenohBus, key: str, capacity: int):
+    def __init__(self, bus: ZenohBus, key: str, capacity: int, wake: bool = True):
         self.key = key
         self.capacity = capacity
         self.dropped = 0
@@ -641,9 +668,12 @@ class _ZenohQueue(Queue):
         self._sub = bus._call(
             f"subscribe {key}", bus._session.declare_subscriber, key, zenoh.handlers.FifoChannel(capacity)
         )
-        self._wakeup = _Wakeup(bus, key)  # declared after the channel: see _Wakeup._after_wakeup
+        # declared after the channel: see _Wakeup._after_wakeup
+        self._wakeup = _Wakeup(bus, key) if wake else None
 
     def wait(self, timeout_s: float) -> list[tuple[str, bytes]]:
+        if self._wakeup is None:
+            return _poll(lambda: self.drain() or None, timeout_s) or []
         return self._wakeup.wait(lambda: self.drain() or None, timeout_s) or []
 
     def drain(self) -> list[tuple[str, bytes]]:
@@ -657,7 +687,8 @@ class _ZenohQueue(Queue):
         return out
 
     def close(self) -> None:
-        self._bus._undeclare(self._wakeup)
+        if self._wakeup is not None:
+            self._bus._undeclare(self._wakeup)
         self._bus._undeclare(self._sub, self)
 
 
@@ -769,6 +800,7 @@ class ZenohBus(Bus):
         self.config = config if config is not None else BusConfig()
         self._lock = threading.Lock()
         self._activity = threading.Event()  # set by every subscription's wake-up callback
+        self._arrival_handler: Callable[[], bool] | None = None
         self._closed = False
         self._queryables: list[_ZenohQueryable] = []
         self._entities: list[Any] = []
@@ -818,11 +850,11 @@ class ZenohBus(Bus):
     def publisher(self, key: str, *, express: bool = False) -> Publisher:
         return self._declared(_ZenohPublisher(self, check_key(key, wildcards=False), express))
 
-    def latest(self, key: str) -> Latest:
-        return self._declared(_ZenohLatest(self, check_key(key)))
+    def latest(self, key: str, *, wake: bool = True) -> Latest:
+        return self._declared(_ZenohLatest(self, check_key(key), wake))
 
-    def queue(self, key: str, capacity: int) -> Queue:
-        return self._declared(_ZenohQueue(self, check_key(key), _check_capacity(capacity)))
+    def queue(self, key: str, capacity: int, *, wake: bool = True) -> Queue:
+        return self._declared(_ZenohQueue(self, check_key(key), _check_capacity(capacity), wake))
 
     def liveliness_token(self, key: str) -> Token:
         return self._declared(_ZenohToken(self, check_key(key, wildcards=False)))
@@ -943,7 +975,8 @@ class MemoryHub:
             for sub in self.subs:
                 if key_intersects(sub.key, key):
                     sub.push(key, payload)
-                    sub._bus._activity.set()
+                    if sub.wake:
+                        sub._bus._activity.set()
             self.cond.notify_all()
 
     def alive(self, key: str) -> bool:
@@ -954,6 +987,7 @@ class MemoryHub:
 class _MemorySub:
     key: str
     _bus: MemoryBus
+    wake: bool = True  # whether a delivery sets the session's activity flag (Bus.latest's ``wake``)
 
     def push(self, key: str, payload: bytes) -> None:
         raise NotImplementedError
@@ -1107,6 +1141,7 @@ class MemoryBus(Bus):
     def __init__(self, hub: MemoryHub | None = None):
         self.hub = hub if hub is not None else MemoryHub()
         self._activity = threading.Event()
+        self._arrival_handler: Callable[[], bool] | None = None  # stored, never called (module doc)
         self._closed = False
         self._subs: list[_MemorySub] = []
         self._tokens: list[_MemoryToken] = []
@@ -1135,13 +1170,17 @@ class MemoryBus(Bus):
         self._check_open(f"declare publisher {key}")
         return _MemoryPublisher(self, check_key(key, wildcards=False))
 
-    def latest(self, key: str) -> Latest:
+    def latest(self, key: str, *, wake: bool = True) -> Latest:
         self._check_open(f"subscribe {key}")
-        return self._add_sub(_MemoryLatest(self, check_key(key)))
+        sub = _MemoryLatest(self, check_key(key))
+        sub.wake = wake
+        return self._add_sub(sub)
 
-    def queue(self, key: str, capacity: int) -> Queue:
+    def queue(self, key: str, capacity: int, *, wake: bool = True) -> Queue:
         self._check_open(f"subscribe {key}")
-        return self._add_sub(_MemoryQueue(self, check_key(key), _check_capacity(capacity)))
+        sub = _MemoryQueue(self, check_key(key), _check_capacity(capacity))
+        sub.wake = wake
+        return self._add_sub(sub)
 
     def liveliness_token(self, key: str) -> Token:
         self._check_open(f"liveliness token {key}")

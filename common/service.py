@@ -19,6 +19,23 @@ idle service then burned ~9 % of a core (controller and predictor measured idle,
 a stack of eight half a core. The pose -> command latency stayed the same within noise
 (``bench/bench_loop.py``: it is dominated by Zenoh's one-way transit, ~0.7 ms per hop on this VM).
 
+**Passes on arrival.** A service whose class sets ``poll_on_arrival = True`` (the hot-path services:
+sim, predictor, controller, and the bench's echo floor) has its pass run right on Zenoh's
+receive thread when a sample arrives on one of its waking subscriptions
+(:meth:`Bus.set_arrival_handler`), instead of the callback setting an event and the main thread waking
+up to run it. Every pass, from either thread, holds the service's lock; the receive thread only
+*tries* the lock (a pass already running on the main thread is left alone, and the flag it sets makes
+the main loop pass again), so it never blocks. After its passes it wakes the main loop only when the
+main loop must re-arm: the service is finished, a pass raised (re-raised by the main loop), or the
+service's next deadline (``idle_wait_s``) is now earlier than the one the main loop sleeps to (e.g. the
+controller's wait for a pending pose's correction). The main loop still runs the timers, the queries
+and the stop. Why: each hop of the lockstep chain sim -> predictor -> controller -> sim paid one
+thread hand-off (event, futex wake-up, GIL hand-over) on top of Zenoh's receive callback, which on
+this 2-core VM, with five processes competing, was about a tenth of a millisecond per hop and more
+under load (a raw three-process Zenoh ring: ~2500 round trips/s passing in the callback against
+1200-2100 through a woken thread). Not for the viewer or the recorder: a long pass on the receive
+thread holds up that session's other samples.
+
 A ``get`` with a payload on the config queryable is a write: the payload (a JSON object) goes to the
 service's ``configure(changes)`` if it has one (runtime switches such as the sim's fault injection),
 and the reply is the status after the change; a service without ``configure`` rejects writes.
@@ -32,8 +49,10 @@ service is given all of them (the launcher passes one set of files and overrides
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import math
 import signal
 import threading
 import time
@@ -120,6 +139,47 @@ def idle_wait_for(service: Service, now_s: float) -> float:
     return min(MAX_IDLE_WAIT_S, max(0.0, wait_s))
 
 
+#: the most passes one arrival runs on the receive thread before it leaves the rest to the main loop
+MAX_ARRIVAL_PASSES = 8
+
+
+class ArrivalPasses:
+    """The arrival handler of a ``poll_on_arrival`` service (module docstring, "Passes on arrival").
+
+    ``lock`` serialises every pass; ``deadline_s`` is the monotonic time the main loop sleeps to, set
+    by the main loop under the lock; ``error`` is an exception a pass raised on the receive thread.
+    """
+
+    def __init__(self, service: Service) -> None:
+        self.service: Service | None = service
+        self.lock = threading.Lock()
+        self.deadline_s = math.inf
+        self.error: BaseException | None = None
+        self.passes = 0  # how many passes ran on the receive thread (status/tests)
+
+    def __call__(self) -> bool:
+        """Run passes now if no other pass is running; True when the main loop must wake."""
+        service = self.service
+        if service is None or not self.lock.acquire(blocking=False):
+            return True
+        try:
+            for _ in range(MAX_ARRIVAL_PASSES):
+                now_s = time.monotonic()
+                self.passes += 1
+                if not service.poll(now_s):
+                    break
+            else:
+                return True  # still busy: the main loop carries on
+            if service.finished:
+                return True
+            return now_s + idle_wait_for(service, now_s) < self.deadline_s
+        except BaseException as exc:  # noqa: BLE001 - handed to the main loop, which re-raises it
+            self.error = exc
+            return True
+        finally:
+            self.lock.release()
+
+
 def add_service_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments every service takes (the run's config and the bus)."""
     parser.add_argument("--config", action="append", default=[], metavar="FILE",
@@ -158,29 +218,49 @@ def serve(
     own_bus = bus is None
     bus = bus if bus is not None else open_bus(bus_config)
     service = None
+    arrival: ArrivalPasses | None = None
+    lock: contextlib.AbstractContextManager[Any] = contextlib.nullcontext()
     try:
         service = make(bus)
         bus.queryable(topics.config(service.name), lambda payload: _config_query(service, payload))
         token = bus.liveliness_token(topics.alive(service.name))
+        if getattr(service, "poll_on_arrival", False):
+            arrival = ArrivalPasses(service)
+            lock = arrival.lock
+            bus.set_arrival_handler(arrival)
         log.info("%s: up on %s", service.name, topics.prefix)
         last_query = 0.0
         while not stop.is_set() and not service.finished:
             now = time.monotonic()
-            busy = service.poll(now)
-            if now - last_query >= MAX_IDLE_WAIT_S:
-                bus.poll_queries()
-                last_query = now
-            if not busy:
-                wait_s = idle_wait_for(service, now)
-                if wait_s > 0.0:
-                    bus.wait_activity(wait_s)
-        bus.poll_queries()
-        token.close()
+            wait_s = 0.0
+            with lock:
+                busy = service.poll(now)
+                if now - last_query >= MAX_IDLE_WAIT_S:
+                    bus.poll_queries()
+                    last_query = now
+                if not busy:
+                    wait_s = idle_wait_for(service, now)
+                    if arrival is not None:
+                        arrival.deadline_s = now + wait_s
+            if arrival is not None and arrival.error is not None:
+                raise arrival.error
+            if wait_s > 0.0:
+                bus.wait_activity(wait_s)
+        if arrival is not None:
+            bus.set_arrival_handler(None)
+            arrival.service = None
+        with lock:
+            bus.poll_queries()
+            token.close()
         log.info("%s: stopping (%s)", service.name, json.dumps(service.status()))
         return service
     finally:
+        if arrival is not None:
+            bus.set_arrival_handler(None)
+            arrival.service = None
         if service is not None:
-            service.close()
+            with lock:
+                service.close()
         if own_bus:
             bus.close()
 

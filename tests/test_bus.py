@@ -178,6 +178,28 @@ def test_wait_activity_wakes_on_a_sample_and_times_out_without_one(new_bus):
     assert b.wait_activity(0.0) is False
 
 
+def test_a_non_waking_subscription_keeps_its_samples_but_does_not_end_wait_activity(new_bus):
+    a, b = new_bus(), new_bus()
+    quiet_queue = b.queue(T.servo_applied, 16, wake=False)
+    quiet_latest = b.latest(T.servo_command, wake=False)
+    applied_pub, command_pub = a.publisher(T.servo_applied), a.publisher(T.servo_command)
+    assert applied_pub.wait_matched(DEADLINE_S) and command_pub.wait_matched(DEADLINE_S)
+    warm_up(applied_pub, quiet_queue.drain)
+    warm_up(command_pub, quiet_latest.take)
+    b.wait_activity(0.0)
+    applied_pub.put(b"u")
+    command_pub.put(b"c")
+    t0 = time.monotonic()
+    assert b.wait_activity(0.1) is False  # the samples arrive, nothing wakes
+    assert time.monotonic() - t0 >= 0.095
+    assert [p for _, p in quiet_queue.drain()] == [b"u"]  # but they are there, in order
+    assert quiet_latest.take() == b"c"
+    command_pub.put(b"d")
+    assert quiet_latest.wait(DEADLINE_S) == b"d"  # wait() still works (it polls)
+    applied_pub.put(b"v")
+    assert [p for _, p in quiet_queue.wait(DEADLINE_S)] == [b"v"]
+
+
 def test_latest_returns_the_newest(new_bus):
     a, b = new_bus(), new_bus()
     latest = b.latest(T.servo_command)

@@ -103,6 +103,7 @@ class ControllerServiceParams:
 
 class ControllerService:
     name = "controller"
+    poll_on_arrival = True  # passes run on Zenoh's receive thread (common.service, "Passes on arrival")
 
     def __init__(
         self,
@@ -139,7 +140,7 @@ class ControllerService:
         self._poses = bus.queue(topics.pose, 4096)
         self._corrections = bus.queue(topics.correction, 4096)
         self._references = bus.queue(topics.reference, 256)
-        self._applied = bus.latest(topics.servo_applied)
+        self._applied = bus.latest(topics.servo_applied, wake=False)  # read on resume only: wakes nothing
         self._run_control = bus.queue(topics.run_control, 64)
         self.run_over = False  # after the sim's RunControl("stop") silence is expected, not a fault
         self._command_pub = CountingPublisher(bus.publisher(topics.servo_command, express=True))

@@ -9,7 +9,11 @@ shares scratch buffers). ``predictor/stats`` every ``STATS_EVERY`` ticks: dictio
 (ticks between the newest pose and the newest learned pair), mean predictive variance, counters.
 
 In real time the applied command of tick k-1 may not be in yet when x_k arrives: the newest applied
-command older than k is used instead and counted (``applied_late``). A pose seen twice (the lockstep sim
+command older than k is used instead and counted (``applied_late``). The applied stream does not wake
+the loop (``Bus.queue(..., wake=False)``): it is drained when a pose arrives (the sim publishes u_{k-1}
+just before x_k on the same connection, so it is normally there already); a pose still waiting for it
+in lockstep re-polls every ``APPLIED_POLL_S``. That saves one loop wake-up per tick on the lockstep
+chain. A pose seen twice (the lockstep sim
 re-sends when it hears nothing) gets its correction again, unchanged.
 
 Fault tolerance:
@@ -59,6 +63,7 @@ log = logging.getLogger("softsmith.predictor")
 
 STATS_EVERY = 25
 APPLIED_WAIT_S = 2.0  # lockstep: how long to wait for u_{k-1} before using the newest one
+APPLIED_POLL_S = 0.0002  # lockstep: how often a pose waiting for u_{k-1} looks again
 _BUFFER_TICKS = 64
 
 
@@ -97,6 +102,7 @@ def _warm_up(params, config: ExperimentConfig) -> None:
 
 class PredictorService:
     name = "predictor"
+    poll_on_arrival = True  # passes run on Zenoh's receive thread (common.service, "Passes on arrival")
 
     def __init__(
         self,
@@ -141,7 +147,7 @@ class PredictorService:
         self.relearns = 0
         self.decode = msg.DecodeCounter()
         self._poses = bus.queue(topics.pose, 4096)
-        self._applied = bus.queue(topics.servo_applied, 4096)
+        self._applied = bus.queue(topics.servo_applied, 4096, wake=False)
         self._correction_pub = CountingPublisher(bus.publisher(topics.correction, express=True))
         self._stats_pub = CountingPublisher(bus.publisher(topics.predictor_stats))
         self._applied_by_tick: dict[int, np.ndarray] = {}
@@ -327,10 +333,11 @@ class PredictorService:
         self._stats_pub.put(msg.encode(stats))
 
     def idle_wait_s(self, now_s: float) -> float:
-        """Idle sleep (``common.service.serve``): in lockstep, to the end of the wait for u_{k-1} of a
-        pending pose; otherwise until something arrives (the worker thread trains on its own)."""
+        """Idle sleep (``common.service.serve``): in lockstep, a pending pose polls for u_{k-1} (which
+        wakes nothing) until the end of its wait; otherwise until something arrives (the worker thread
+        trains on its own)."""
         if self._pending and self.lockstep:
-            return self._pending_since_s + APPLIED_WAIT_S - now_s
+            return min(APPLIED_POLL_S, self._pending_since_s + APPLIED_WAIT_S - now_s)
         return math.inf
 
     def status(self) -> dict[str, Any]:

@@ -1,13 +1,17 @@
 """``softsmith recorder`` writes every message under ``softsmith/<robot>/**`` to MCAP; ``softsmith replay``
 publishes a recording again.
 
-The recorder drains a FIFO subscription from its own loop (no work on Zenoh threads) and writes each
-sample with its arrival time as log time; its status (``recorder/config`` query) reports how many
-messages it wrote, per key, so the launcher can wait until everything published has been recorded
-before it stops the run.
+The recorder drains a FIFO subscription from its own loop every :data:`DRAIN_PERIOD_S` and writes each
+sample with the drain time as log time (so log times are late by up to that period; each message also
+carries its publisher's ``stamp_ns``). The subscription does not wake the loop (``wake=False``): waking
+the recorder on each of the ~5 messages per tick, with a callback per sample on Zenoh's receive thread,
+took CPU that the lockstep chain sim -> predictor -> controller needs on a 2-core machine (lockstep
+~300 -> ~370 ticks/s without those wake-ups, ``bench/bench_loop.py``). Its status (``recorder/config``
+query) reports how many messages it wrote, per key, so the launcher can wait until everything published
+has been recorded before it stops the run.
 
-Where a message could be lost on its way here: not in the recorder's FIFO (65 536 samples, emptied on
-every pass of the loop, at most 10 ms apart; a full Zenoh FIFO would block the session's receive thread,
+Where a message could be lost on its way here: not in the recorder's FIFO (65 536 samples, emptied every
+:data:`DRAIN_PERIOD_S`; a full Zenoh FIFO would block the session's receive thread,
 not drop), but in a sender's transmission queue - the publisher's, or the router's towards the recorder -
 which drops a sample (``CongestionControl.DROP``) when it has no free batch for 1 ms. ``softsmith up``
 runs every process with 16 batches per priority instead of Zenoh's 2 for that reason
@@ -35,6 +39,9 @@ from services.recorder.mcap_io import McapRecorder, read_mcap
 
 log = logging.getLogger("softsmith.recorder")
 
+#: how often the loop empties the FIFO and writes (s): the log-time resolution
+DRAIN_PERIOD_S = 0.005
+
 
 class RecorderService:
     name = "recorder"
@@ -44,7 +51,7 @@ class RecorderService:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.finished = False
         self._writer = McapRecorder(self.path)
-        self._queue = bus.queue(topics.all(), 65536)
+        self._queue = bus.queue(topics.all(), 65536, wake=False)
         self.per_key: Counter[str] = Counter()
 
     def poll(self, now_s: float) -> bool:
@@ -54,6 +61,10 @@ class RecorderService:
             self._writer.write(key, payload, stamp)
             self.per_key[key] += 1
         return bool(items)
+
+    def idle_wait_s(self, now_s: float) -> float:
+        """Idle sleep (``common.service.serve``): one drain period (nothing wakes this loop early)."""
+        return DRAIN_PERIOD_S
 
     def status(self) -> dict[str, Any]:
         return {

@@ -97,6 +97,7 @@ class SimServiceParams:
 
 class SimService:
     name = "sim"
+    poll_on_arrival = True  # passes run on Zenoh's receive thread (common.service, "Passes on arrival")
 
     def __init__(
         self,
