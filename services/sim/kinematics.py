@@ -425,12 +425,21 @@ def backbone_points_m(q: np.ndarray, length0_m: float, radius_m: float, points_p
     if n < 1:
         raise InputError(f"points_per_module must be >= 1, got {points_per_module}")
     Tb = np.eye(4) if base_T is None else np.asarray(base_T, dtype=float)
+    Rb, pb = Tb[:3, :3], Tb[:3, 3]
+    q1, q2 = np.ascontiguousarray(qv[0:3]), np.ascontiguousarray(qv[3:6])
+    L0, r = float(length0_m), float(radius_m)
+    p, R = np.empty(3), np.empty((3, 3))
+    # the PCC kernel directly (module_transform re-validates and builds a 4x4 per point: 5x slower,
+    # and the sim publishes this shape on the tick's hot path)
+    _module_point(q1, L0, r, 1.0, _C1_SERIES, _C2_SERIES, p, R)
+    R1, p1 = Rb @ R, Rb @ p + pb  # T_base T_1(q1)
     out = np.empty((2 * n + 1, 3))
-    out[0] = Tb[:3, 3]
-    T1 = Tb @ module_transform(qv[0:3], length0_m, radius_m)
+    out[0] = pb
     for j in range(1, n + 1):
-        out[j] = (Tb @ module_transform(qv[0:3], length0_m, radius_m, j / n))[:3, 3]
-        out[n + j] = (T1 @ module_transform(qv[3:6], length0_m, radius_m, j / n))[:3, 3]
+        _module_point(q1, L0, r, j / n, _C1_SERIES, _C2_SERIES, p, R)
+        out[j] = Rb @ p + pb
+        _module_point(q2, L0, r, j / n, _C1_SERIES, _C2_SERIES, p, R)
+        out[n + j] = R1 @ p + p1
     return out
 
 
