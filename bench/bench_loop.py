@@ -1,13 +1,16 @@
 """The distributed control loop: pose -> command latency in real time, and the lockstep tick rate.
 
 1. Latency. A router and the controller (+ predictor) run as subprocesses in real time; this process
-   plays the robot: every 20 ms it publishes ``servos/applied`` of tick k-1 and ``tracker/pose`` of tick k
-   and times the arrival of ``servos/command`` of tick k. Measured three times in the same run: with the
-   learned predictor in the loop (pose -> predictor -> correction -> controller -> command), with the
-   controller alone (pose -> controller -> command), and, as the baseline, the floor: an echo service
-   (``bench/echo_service.py``: the same serve loop, decode and encode, no algorithm) - one service
-   hop through the router, which the controller-alone path cannot beat. Median and p99 of each and
-   their ratios to the floor.
+   plays the robot: every 20 ms it publishes ``servos/applied`` of tick k-1 and ``tracker/pose`` of
+   tick k and waits for ``servos/command`` of tick k. Two figures per path: **pose published -> command
+   published** (the issue's definition: the command's ``stamp_ns``, taken by the controller just
+   before it publishes, minus the pose's, taken here just before publishing; one host clock) and pose
+   published -> command received back here (one more transit, and this process's own wake-up).
+   Three paths in the same run: the learned predictor in the loop (pose -> predictor -> correction ->
+   controller -> command), the controller alone (pose -> controller -> command), and, as the baseline,
+   the floor: an echo service (``bench/echo_service.py``: the same serve loop, decode and encode, no
+   algorithm) - one service hop through the router, which the controller-alone path cannot beat.
+   Median and p99 of each and their ratios to the floor.
 2. Lockstep rate: ``softsmith up --lockstep --no-viz`` (ldn3, 20 s of protocol) in ticks per second of run
    wall time, beside the in-process loop of the same config (the baseline: no bus at all).
 Targets (issue 5): median < 1 ms, p99 < 3 ms, lockstep >= 500 ticks/s.
@@ -35,9 +38,10 @@ from services.sim.arm import Arm
 N_TICKS = 1000
 
 
-def _latency(path: str) -> np.ndarray:
-    """Pose -> command latencies (ms) over the real-time ticks for ``path``: "predictor" (controller +
-    predictor), "controller" (controller alone) or "echo" (the floor)."""
+def _latency(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """(pose published -> command published, pose published -> command received) in ms over the
+    real-time ticks for ``path``: "predictor" (controller + predictor), "controller" (controller alone)
+    or "echo" (the floor); NaN where no command came."""
     config = load_experiment_config()
     with tempfile.TemporaryDirectory() as tmp:
         port = free_port()
@@ -65,6 +69,7 @@ def _latency(path: str) -> np.ndarray:
                 arm = Arm(config.arm, seed=0)
                 x = arm.reset()
                 lat = np.full(N_TICKS, np.nan)
+                published = np.full(N_TICKS, np.nan)
                 u = arm.initial_command_rad
                 next_t = time.monotonic()
                 for k in range(N_TICKS):
@@ -72,7 +77,8 @@ def _latency(path: str) -> np.ndarray:
                     if k > 0:
                         applied_pub.put(msg.encode(msg.ServoApplied(k - 1, time.time_ns(), u)))
                     t0 = time.perf_counter()
-                    pose_pub.put(msg.encode(msg.Pose.from_vector(k, time.time_ns(), x)))
+                    pose_ns = time.time_ns()
+                    pose_pub.put(msg.encode(msg.Pose.from_vector(k, pose_ns, x)))
                     got = None
                     while got is None and time.perf_counter() - t0 < 0.019:
                         for _key, p in commands.wait(0.019 - (time.perf_counter() - t0)):
@@ -81,10 +87,11 @@ def _latency(path: str) -> np.ndarray:
                                 got = m
                     if got is not None:
                         lat[k] = time.perf_counter() - t0
+                        published[k] = (got.stamp_ns - pose_ns) / 1e9
                         u = got.goal_rad
                     x = arm.step(u).pose
                     time.sleep(max(0.0, next_t - time.monotonic()))
-            return lat[50:] * 1e3  # the first second warms up the routes
+            return published[50:] * 1e3, lat[50:] * 1e3  # the first second warms up the routes
         finally:
             stack.stop()
 
@@ -104,15 +111,21 @@ def main() -> None:
     rows = []
     for label, path in (("echo service (floor, baseline)", "echo"), ("controller alone", "controller"),
                         ("controller + predictor", "predictor")):
-        lat = _latency(path)
-        ok = lat[np.isfinite(lat)]
-        rows.append((label, np.median(ok), np.percentile(ok, 99), int(np.sum(~np.isfinite(lat)))))
+        published, received = _latency(path)
+        row = [label, int(np.sum(~np.isfinite(received)))]
+        for lat in (published, received):
+            ok = lat[np.isfinite(lat)]
+            row += [np.median(ok), np.percentile(ok, 99)]
+        rows.append(row)
     print(f"pose -> command latency over {N_TICKS - 50} real-time ticks (loopback, Python router):")
-    floor_med, floor_p99 = rows[0][1], rows[0][2]
-    for label, med, p99, missed in rows:
-        print(f"  {label:<32} median {med:6.3f} ms ({med / floor_med:4.2f}x floor)   "
-              f"p99 {p99:6.3f} ms ({p99 / floor_p99:4.2f}x floor)   missed {missed}")
-    print("  targets (controller + predictor): median < 1 ms, p99 < 3 ms")
+    for title, col in (("pose published -> command published", 2), ("pose published -> command received back", 4)):
+        print(f" {title}:")
+        floor_med, floor_p99 = rows[0][col], rows[0][col + 1]
+        for row in rows:
+            med, p99 = row[col], row[col + 1]
+            print(f"  {row[0]:<32} median {med:6.3f} ms ({med / floor_med:4.2f}x floor)   "
+                  f"p99 {p99:6.3f} ms ({p99 / floor_p99:4.2f}x floor)   missed {row[1]}")
+    print("  targets (controller + predictor, published -> published): median < 1 ms, p99 < 3 ms")
     dist, inproc = _lockstep_rate()
     print(f"lockstep rate: distributed {dist:.0f} ticks/s vs in-process {inproc:.0f} ticks/s "
           f"(ratio {dist / inproc:.2f}; target >= 500 ticks/s = 10x real time)")
