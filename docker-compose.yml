@@ -6,6 +6,9 @@
 #
 # - Endpoints come from the environment (SOFTSMITH_ZENOH_MODE / _CONNECT / _LISTEN): every service is a
 #   client of tcp/router:7447; multicast scouting is off everywhere (softsmith's default), nothing scouts.
+# - Every process, the router included, reads config/zenoh-stack.json5 (in the image; written from
+#   experiments.launcher.stack_zenoh_config, as `softsmith up` writes runs/<id>/zenoh.json5): 16 transmit
+#   batches per priority instead of Zenoh's 2, without which samples were dropped under load (docs/lab-deployment.md).
 # - Health: `softsmith alive SERVICE` passes when the service's liveliness token is on the router (the
 #   router's own check opens a client session to it).
 # - Devices: the host's tracker and servo adapters appear in their containers as /dev/softsmith-tracker
@@ -31,6 +34,7 @@ services:
     image: softsmith:latest
     command: ["router"]
     environment:
+      SOFTSMITH_ZENOH_CONFIG_FILE: "/app/config/zenoh-stack.json5"
       SOFTSMITH_ZENOH_LISTEN: "tcp/0.0.0.0:7447"
     ports:
       - "127.0.0.1:7447:7447"
@@ -49,6 +53,7 @@ services:
               "--config", "${SOFTSMITH_DEVICES_CONFIG:-config/emulated.toml}",
               "--set", "tracker.aurora.port=/dev/softsmith-tracker"]
     environment:
+      SOFTSMITH_ZENOH_CONFIG_FILE: "/app/config/zenoh-stack.json5"
       SOFTSMITH_ZENOH_MODE: "client"
       SOFTSMITH_ZENOH_CONNECT: "tcp/router:7447"
     devices:
@@ -73,6 +78,7 @@ services:
               "--config", "${SOFTSMITH_DEVICES_CONFIG:-config/emulated.toml}",
               "--set", "servos.bus.port=/dev/softsmith-servos"]
     environment:
+      SOFTSMITH_ZENOH_CONFIG_FILE: "/app/config/zenoh-stack.json5"
       SOFTSMITH_ZENOH_MODE: "client"
       SOFTSMITH_ZENOH_CONNECT: "tcp/router:7447"
     devices:
@@ -96,6 +102,7 @@ services:
     image: softsmith:latest
     command: ["predictor", "--robot", "${SOFTSMITH_ROBOT:-arm0}", "--method", "${SOFTSMITH_METHOD:-ldn3}"]
     environment:
+      SOFTSMITH_ZENOH_CONFIG_FILE: "/app/config/zenoh-stack.json5"
       SOFTSMITH_ZENOH_MODE: "client"
       SOFTSMITH_ZENOH_CONNECT: "tcp/router:7447"
     volumes:
@@ -116,6 +123,7 @@ services:
     image: softsmith:latest
     command: ["controller", "--robot", "${SOFTSMITH_ROBOT:-arm0}", "--gain", "${SOFTSMITH_GAIN:-medium}"]
     environment:
+      SOFTSMITH_ZENOH_CONFIG_FILE: "/app/config/zenoh-stack.json5"
       SOFTSMITH_ZENOH_MODE: "client"
       SOFTSMITH_ZENOH_CONNECT: "tcp/router:7447"
     volumes:
@@ -136,6 +144,7 @@ services:
     image: softsmith:latest
     command: ["recorder", "--robot", "${SOFTSMITH_ROBOT:-arm0}", "--out", "/data/softsmith.mcap"]
     environment:
+      SOFTSMITH_ZENOH_CONFIG_FILE: "/app/config/zenoh-stack.json5"
       SOFTSMITH_ZENOH_MODE: "client"
       SOFTSMITH_ZENOH_CONNECT: "tcp/router:7447"
     volumes:
@@ -158,6 +167,7 @@ services:
               "--grpc-port", "9876", "--rrd", "/data/softsmith.rrd"]
     network_mode: host
     environment:
+      SOFTSMITH_ZENOH_CONFIG_FILE: "/app/config/zenoh-stack.json5"
       SOFTSMITH_ZENOH_MODE: "client"
       SOFTSMITH_ZENOH_CONNECT: "tcp/127.0.0.1:7447"
     volumes:

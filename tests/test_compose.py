@@ -24,7 +24,7 @@ from common.bus import BusConfig, ZenohBus, check_endpoint, zenoh_config_entries
 from common.errors import ConfigError
 from common.router import run_router
 from common.topics import Topics
-from experiments.launcher import free_port
+from experiments.launcher import free_port, stack_zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPOSE = ROOT / "docker-compose.yml"
@@ -320,6 +320,19 @@ def test_every_service_has_its_endpoint_and_nothing_scouts(compose):
             low = text.lower()
             assert "multicast" not in low and "udp/" not in low and "scouting" not in low, f"{name}: {text!r}"
             assert not re.search(r"\b22[4-9]\.|\b23[0-9]\.", text), f"{name}: multicast address in {text!r}"
+
+
+def test_every_process_runs_with_the_stacks_transmission_queues(compose):
+    """The 16 batches per priority `softsmith up` gives every process (experiments.launcher), shipped as
+    config/zenoh-stack.json5 and named by every container (router included), inside the image."""
+    shipped = ROOT / "config" / "zenoh-stack.json5"
+    assert json.loads(shipped.read_text()) == stack_zenoh_config()
+    for name, svc in compose["services"].items():
+        path = svc["environment"].get("SOFTSMITH_ZENOH_CONFIG_FILE")
+        assert path == "/app/config/zenoh-stack.json5", f"{name}: {path!r}"
+        assert BusConfig.from_env(environ=svc["environment"]).zenoh_config_file == path
+    dockerfile = DOCKERFILE.read_text()
+    assert "COPY config ./config" in dockerfile and "WORKDIR /app" in dockerfile
 
 
 def test_healthchecks_use_softsmith_alive(compose):
