@@ -731,3 +731,15 @@ class Arm:
                 if lam > 1e6:
                     raise NumericalError("static equilibrium search stalled")
         raise NumericalError(f"static equilibrium not found (|grad| = {np.max(np.abs(g)):.3g} N)")
+
+
+def warm_up_kernels(params: ArmParams) -> None:
+    """Step a throwaway arm once and draw its backbone, so the compiled kernels are loaded now.
+
+    The first ``Arm.step`` of a process takes ~30 ms (numba loads its cached kernels); a service that
+    did not call this before declaring itself alive ran tick 1 of every real-time run ~30 ms late, and
+    the command of tick 2 or 3 counted as late."""
+    scratch = Arm(params, seed=0)
+    scratch.reset()
+    scratch.step(scratch.initial_command_rad)
+    scratch.backbone_m()

@@ -47,7 +47,7 @@ from common.service import SERVICE_SECTIONS, serve_args
 from common.topics import Topics
 from experiments.config import ExperimentConfig, default_config_path
 from services.servos.dynamixel import DynamixelParams
-from services.sim.arm import Arm
+from services.sim.arm import Arm, warm_up_kernels
 from services.sim.devices import VirtualAurora, VirtualDynamixelBus
 from services.tracker.aurora import AuroraParams
 
@@ -108,6 +108,7 @@ class DeviceSimService:
         self.n_ticks = n_ticks
         self.shape_every = shape_every
         self.dt_s = config.arm.dt_s
+        warm_up_kernels(config.arm)  # the first real tick must not pay for loading them
         self.arm = Arm(config.arm, seed=seed)
         self._lock = threading.Lock()  # the device threads read the pose and write the goals
         self.decode = msg.DecodeCounter()

@@ -48,7 +48,7 @@ from common.service import (
 from common.topics import Topics
 from experiments.config import ExperimentConfig, default_config_path
 from services.servos.safety import STATUS_WATCHDOG_HOLD, STATUS_WATCHDOG_SAFE, SafetyParams, ServoSafety
-from services.sim.arm import Arm, ArmParams
+from services.sim.arm import Arm, ArmParams, warm_up_kernels
 
 log = logging.getLogger("softsmith.sim")
 
@@ -118,6 +118,7 @@ class SimService:
         self.lockstep = lockstep
         self.n_ticks = n_ticks
         self.shape_every = shape_every
+        warm_up_kernels(config.arm)  # the first real tick must not pay for loading them
         self.arm = Arm(config.arm, seed=seed)
         self.dt_s = config.arm.dt_s
         self.x = self.arm.reset()
