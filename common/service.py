@@ -155,7 +155,6 @@ class ArrivalPasses:
         self.lock = threading.Lock()
         self.deadline_s = math.inf
         self.error: BaseException | None = None
-        self.passes = 0  # how many passes ran on the receive thread (status/tests)
 
     def __call__(self) -> bool:
         """Run passes now if no other pass is running; True when the main loop must wake."""
@@ -165,7 +164,6 @@ class ArrivalPasses:
         try:
             for _ in range(MAX_ARRIVAL_PASSES):
                 now_s = time.monotonic()
-                self.passes += 1
                 if not service.poll(now_s):
                     break
             else:
