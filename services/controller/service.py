@@ -137,7 +137,11 @@ class ControllerService:
         self.decode = msg.DecodeCounter()
         self._bus = bus
         self._predictor_alive_key = topics.alive("predictor")
-        self._poses = bus.queue(topics.pose, 4096)
+        # In lockstep with a predictor every pose waits for its correction anyway: the pose wakes nothing
+        # and is taken in the pass the correction wakes (one pass per tick instead of two, on a chain
+        # where the two cores are the limit). In real time the pose must wake the loop: its arrival
+        # starts the bounded wait for the correction.
+        self._poses = bus.queue(topics.pose, 4096, wake=not (lockstep and use_predictor))
         self._corrections = bus.queue(topics.correction, 4096)
         self._references = bus.queue(topics.reference, 256)
         self._applied = bus.latest(topics.servo_applied, wake=False)  # read on resume only: wakes nothing
