@@ -10,7 +10,9 @@
    controller -> command), the controller alone (pose -> controller -> command), and, as the baseline,
    the floor: an echo service (``bench/echo_service.py``: the same serve loop, decode and encode, no
    algorithm) - one service hop through the router, which the controller-alone path cannot beat.
-   Median and p99 of each and their ratios to the floor.
+   Median and p99 of each and their ratios to the floor. Last, the bus alone: the predictor path's two
+   hops through two raw Zenoh relays (``bench/raw_relay.py``, no softsmith code, re-publishing from the
+   subscriber callback) - what the pose -> command target has to be compared with on this machine.
 2. Lockstep rate: ``softsmith up --lockstep --no-viz`` (ldn3, 20 s of protocol) in ticks per second of run
    wall time, beside the in-process loop of the same config (the baseline: no bus at all).
 Targets (issue 5): median < 1 ms, p99 < 3 ms, lockstep >= 500 ticks/s.
@@ -19,6 +21,7 @@ Targets (issue 5): median < 1 ms, p99 < 3 ms, lockstep >= 500 ticks/s.
 from __future__ import annotations
 
 import json
+import struct
 import subprocess
 import sys
 import tempfile
@@ -96,6 +99,47 @@ def _latency(path: str) -> tuple[np.ndarray, np.ndarray]:
             stack.stop()
 
 
+def _raw_latency() -> tuple[np.ndarray, np.ndarray]:
+    """The same measurement through two raw Zenoh relays (``bench/raw_relay.py``: re-publish from the
+    subscriber callback, no softsmith code): the bus-only floor of the predictor path's two hops."""
+    with tempfile.TemporaryDirectory() as tmp:
+        port = free_port()
+        stack = Stack(Path(tmp), port, "bench")
+        try:
+            stack.start("router", ["router", "--listen", stack.endpoint])
+            assert wait_port(port, 20)
+            keys = ("bench/raw/pose", "bench/raw/correction", "bench/raw/command")
+            for name, key_in, key_out in (("relay1", keys[0], keys[1]), ("relay2", keys[1], keys[2])):
+                stack.start(name, ["--connect", stack.endpoint, "--in", key_in, "--out", key_out],
+                            module="bench.raw_relay")
+            with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
+                replies = bus.queue(keys[2], 4096)
+                pub = bus.publisher(keys[0], express=True)
+                deadline = time.monotonic() + 60
+                while not replies.wait(0.1):  # the relays are up and their routes settled
+                    assert time.monotonic() < deadline, "raw relays did not answer"
+                    pub.put(struct.pack("<q", 0))
+                time.sleep(0.2)
+                replies.drain()
+                lat = np.full(N_TICKS, np.nan)
+                published = np.full(N_TICKS, np.nan)
+                next_t = time.monotonic()
+                for k in range(N_TICKS):
+                    next_t += 0.02
+                    t0 = time.perf_counter()
+                    pose_ns = time.time_ns()
+                    pub.put(struct.pack("<q", pose_ns))
+                    for _key, payload in replies.wait(0.019):
+                        sent_ns, _, out_ns = struct.unpack("<qqq", payload)
+                        if sent_ns == pose_ns:
+                            lat[k] = time.perf_counter() - t0
+                            published[k] = (out_ns - pose_ns) / 1e9
+                    time.sleep(max(0.0, next_t - time.monotonic()))
+            return published[50:] * 1e3, lat[50:] * 1e3
+        finally:
+            stack.stop()
+
+
 def _lockstep_rate() -> tuple[float, float]:
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "common.cli", "up", "--method", "ldn3", "--gain", "medium", "--lockstep",
@@ -110,8 +154,8 @@ def _lockstep_rate() -> tuple[float, float]:
 def main() -> None:
     rows = []
     for label, path in (("echo service (floor, baseline)", "echo"), ("controller alone", "controller"),
-                        ("controller + predictor", "predictor")):
-        published, received = _latency(path)
+                        ("controller + predictor", "predictor"), ("raw Zenoh, two relays (bus floor)", "raw")):
+        published, received = _raw_latency() if path == "raw" else _latency(path)
         row = [label, int(np.sum(~np.isfinite(received)))]
         for lat in (published, received):
             ok = lat[np.isfinite(lat)]
