@@ -26,9 +26,10 @@ receive thread when a sample arrives on one of its waking subscriptions
 up to run it. Every pass, from either thread, holds the service's lock; the receive thread only
 *tries* the lock (a pass already running on the main thread is left alone, and the flag it sets makes
 the main loop pass again), so it never blocks. After its passes it wakes the main loop only when the
-main loop must re-arm: the service is finished, a pass raised (re-raised by the main loop), or the
-service's next deadline (``idle_wait_s``) is now earlier than the one the main loop sleeps to (e.g. the
-controller's wait for a pending pose's correction). The main loop still runs the timers, the queries
+main loop must re-arm or look: the service is finished, a pass raised (re-raised by the main loop), the
+first pass found nothing (the sample was not in its channel yet), or the service's next deadline
+(``idle_wait_s``) is now earlier than the one the main loop sleeps to (e.g. the controller's wait for a
+pending pose's correction). The main loop still runs the timers, the queries
 and the stop. Why: each hop of the lockstep chain sim -> predictor -> controller -> sim paid one
 thread hand-off (event, futex wake-up, GIL hand-over) on top of Zenoh's receive callback, which on
 this 2-core VM, with five processes competing, was about a tenth of a millisecond per hop and more
@@ -162,12 +163,14 @@ class ArrivalPasses:
         if service is None or not self.lock.acquire(blocking=False):
             return True
         try:
-            for _ in range(MAX_ARRIVAL_PASSES):
+            for passes in range(MAX_ARRIVAL_PASSES):  # noqa: B007 - read after the loop
                 now_s = time.monotonic()
                 if not service.poll(now_s):
                     break
             else:
                 return True  # still busy: the main loop carries on
+            if passes == 0:
+                return True  # the sample was not in its channel yet (see bus._Wakeup): the main loop looks
             if service.finished:
                 return True
             return now_s + idle_wait_for(service, now_s) < self.deadline_s

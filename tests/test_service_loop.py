@@ -86,14 +86,19 @@ class Scripted:
 
 
 def test_arrival_wakes_the_main_loop_only_to_re_arm() -> None:
+    idle = Scripted([], wait_s=5.0)
+    idle_passes = ArrivalPasses(idle)
+    idle_passes.deadline_s = time.monotonic() + 0.009
+    assert idle_passes() is True and idle.polls == 1  # a first pass that found nothing: the main loop looks
     svc = Scripted([True, False], wait_s=0.0005)
     passes = ArrivalPasses(svc)
     # the main loop sleeps to a deadline at most MAX_IDLE_WAIT_S (10 ms) away
     passes.deadline_s = time.monotonic() + 0.009  # the service's new 0.5 ms deadline is earlier: wake
     assert passes() is True and svc.polls == 2  # busy, then idle: two passes
     svc.wait_s = 5.0  # clipped to 10 ms, later than the main loop's: let it sleep
+    svc.busy = [True]
     passes.deadline_s = time.monotonic() + 0.009
-    assert passes() is False and svc.polls == 3
+    assert passes() is False and svc.polls == 4
 
 
 def test_arrival_leaves_a_running_pass_alone_and_stops_after_the_pass_limit() -> None:
