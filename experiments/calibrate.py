@@ -12,7 +12,17 @@ and every seed, averaging each of the six cells over the seeds, and scoring
 (0 = every cell equal to the paper's; a cell off by a factor 1.25 either way adds ln 1.25 / 6 = 0.037).
 The learned rows are never used: they are what the calibrated simulator predicts.
 
-Search (all randomness from ``--seed``): trial 0 is the base config itself, then ``--trials`` points
+``--objective`` says what the search minimises. ``mean`` (the default) is the score above; it happily
+trades one cell far out for five close ones. ``max`` is the minimax objective
+
+    max_log = max_cells |ln(sim_cell / paper_cell)|
+
+with ties broken by the score (the trials compared as the pair (max_log, score)). ``max_log <= ln 1.25 =
+0.223`` puts every cell within a factor 1.25 of the paper's either way, i.e. within [-20 %, +25 %] - a
+little stricter on the low side than the "within 25 %" figure ``worst_cell`` = max |sim / paper - 1|.
+
+Search (all randomness from ``--seed``): trial 0 is the base config itself (clipped into the box, with a
+warning when a value lies outside it - widen the box to re-measure such a setting), then ``--trials`` points
 drawn uniformly in the parameter box (log-uniform for log parameters, uniform over the choices of a
 categorical one), then ``--refine`` rounds of local refinement around the best trial so far - each round
 perturbs the best point's unit-box coordinates by a Gaussian of width ``step`` (choices: switched with
@@ -24,8 +34,9 @@ runs spread by 0.5-1.6 mm, so for it the two agree; in the simulator one seed in
 an arm that latches off the circle - can otherwise buy a good mean).
 
 Outputs in ``--out``: ``trials.csv`` (one row per trial: parameters, the six cell values (mean or median)
-and standard deviations over the seeds, score, worst cell), ``runs.csv`` (one row per run), ``best.json`` (the best
-trial with its ``--set`` lines and a TOML snippet) and ``search.json`` (the settings of the search).
+and standard deviations over the seeds, score, max |ln| ratio, worst cell), ``runs.csv`` (one row per run),
+``best.json`` (the best trial under the objective, with its ``--set`` lines and a TOML snippet) and
+``search.json`` (the settings of the search).
 """
 
 from __future__ import annotations
@@ -101,15 +112,31 @@ def cell_stats(runs: Iterable[dict[str, Any]], statistic: str) -> dict[tuple[str
     return out
 
 
-def score(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, str], float]) -> float:
-    """Mean over the paper's cells of |ln(sim / paper)|; inf if a cell is missing, non-finite or <= 0."""
+def _abs_log_ratios(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, str], float]) -> list[float] | None:
+    """|ln(sim / paper)| per paper cell; None if a cell is missing, non-finite or <= 0."""
     terms = []
     for key, target in paper_mm.items():
         v = sim_mm.get(key, math.nan)
         if not (v is not None and math.isfinite(v) and v > 0):
-            return math.inf
+            return None
         terms.append(abs(math.log(v / target)))
-    return float(np.mean(terms))
+    return terms
+
+
+def score(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, str], float]) -> float:
+    """Mean over the paper's cells of |ln(sim / paper)|; inf if a cell is missing, non-finite or <= 0."""
+    terms = _abs_log_ratios(sim_mm, paper_mm)
+    return math.inf if terms is None else float(np.mean(terms))
+
+
+def max_log_ratio(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, str], float]) -> float:
+    """max over the paper's cells of |ln(sim / paper)| (the ``--objective max`` figure); inf if a cell is
+    missing, non-finite or <= 0."""
+    terms = _abs_log_ratios(sim_mm, paper_mm)
+    return math.inf if terms is None else float(max(terms))
+
+
+OBJECTIVES = ("mean", "max")
 
 
 def worst_cell(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, str], float]) -> float:
@@ -297,6 +324,7 @@ class Trial:
     cells: dict[tuple[str, str], tuple[float, float, int]] = field(default_factory=dict)
     score: float = math.inf
     worst: float = math.inf
+    max_log: float = math.inf
 
 
 class Evaluator:
@@ -343,6 +371,7 @@ def evaluate(trial: Trial, evaluator: Evaluator, seeds: Sequence[int], paper: di
     means = {k: v[0] for k, v in trial.cells.items()}
     trial.score = score(means, paper)
     trial.worst = worst_cell(means, paper)
+    trial.max_log = max_log_ratio(means, paper)
     return trial
 
 
@@ -386,10 +415,12 @@ def search(
     step: float = 0.15,
     patience: int = 3,
     statistic: str = "mean",
+    objective: str = "mean",
     on_trial: Callable[[Trial], None] = lambda t: None,
 ) -> list[Trial]:
     """Base trial, ``n_random`` uniform trials, then ``n_refine`` refinement rounds (one trial each) around
-    the best so far; returns every trial in order (see the module doc)."""
+    the best so far under ``objective``; returns every trial in order (see the module doc)."""
+    check_objective(objective)
     rng = np.random.default_rng(rng_seed)
     trials: list[Trial] = []
 
@@ -403,12 +434,12 @@ def search(
     best = run(base_unit, "base")
     for _ in range(n_random):
         t = run(rng.random(len(space)), "random")
-        if t.score < best.score:
+        if objective_key(t, objective) < objective_key(best, objective):
             best = t
     stale = 0
     for _ in range(n_refine):
         t = run(perturb(rng, space, best.unit, step), "refine")
-        if t.score < best.score:
+        if objective_key(t, objective) < objective_key(best, objective):
             best, stale = t, 0
         else:
             stale += 1
@@ -417,8 +448,20 @@ def search(
     return trials
 
 
-def best_trial(trials: Sequence[Trial]) -> Trial:
-    return min(trials, key=lambda t: (t.score, t.index))
+def check_objective(objective: str) -> None:
+    if objective not in OBJECTIVES:
+        raise ConfigError(f"unknown objective {objective!r}; valid: {', '.join(OBJECTIVES)}")
+
+
+def objective_key(trial: Trial, objective: str) -> tuple[float, ...]:
+    """What the search minimises: (score,) for ``mean``, (max_log, score) for ``max`` (ties by the mean)."""
+    check_objective(objective)
+    return (trial.score,) if objective == "mean" else (trial.max_log, trial.score)
+
+
+def best_trial(trials: Sequence[Trial], objective: str = "mean") -> Trial:
+    """The best trial under ``objective``; equal keys go to the earlier trial."""
+    return min(trials, key=lambda t: (*objective_key(t, objective), t.index))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -430,7 +473,8 @@ def _cell_columns() -> list[str]:
 
 
 def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]) -> None:
-    cols = ["trial", "stage", *[p.key for p in space], *_cell_columns(), "score", "worst_cell", "failed_runs"]
+    cols = ["trial", "stage", *[p.key for p in space], *_cell_columns(), "score", "max_log_ratio", "worst_cell",
+            "failed_runs"]
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
@@ -442,7 +486,7 @@ def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]
                     cells += [f"{mean:.4f}", f"{std:.4f}"]
             failed = sum(1 for r in t.runs if r["error"])
             w.writerow([t.index, t.stage, *[t.values[p.key] for p in space], *cells, f"{t.score:.6f}",
-                        f"{t.worst:.4f}", failed])
+                        f"{t.max_log:.6f}", f"{t.worst:.4f}", failed])
 
 
 def write_runs_csv(path: Path, trials: Sequence[Trial]) -> None:
@@ -479,15 +523,19 @@ def format_cells(trial: Trial, paper: dict[tuple[str, str], float]) -> str:
             mean, std, n = trial.cells.get((g, p), (math.nan, math.nan, 0))
             lines.append(f"{g:<8} {p:<10} {mean:8.2f} +/- {std:5.2f} (n={n})  {paper[(g, p)]:8.2f}     "
                          f"{mean / paper[(g, p)]:6.3f}")
-    lines.append(f"score {trial.score:.4f} (mean |ln(sim/paper)|), worst cell {trial.worst:+.1%} off")
+    lines.append(f"score {trial.score:.4f} (mean |ln(sim/paper)|), max |ln(sim/paper)| {trial.max_log:.4f}, "
+                 f"worst cell {trial.worst:+.1%} off")
     return "\n".join(lines)
 
 
-def best_record(space: Sequence[Param], trial: Trial, paper: dict[tuple[str, str], float]) -> dict[str, Any]:
+def best_record(space: Sequence[Param], trial: Trial, paper: dict[tuple[str, str], float],
+                objective: str = "mean") -> dict[str, Any]:
     return {
         "trial": trial.index,
         "stage": trial.stage,
+        "objective": objective,
         "score": trial.score,
+        "max_log_ratio": trial.max_log,
         "worst_cell": trial.worst,
         "values": trial.values,
         "set": [f"--set {o}" for o in trial.overrides],
@@ -529,6 +577,10 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--statistic", default="mean", choices=STATISTICS,
                         help="a cell's value over the seeds: mean (as the paper reports) or median (robust to one "
                         "seed in a different regime; the paper's spread is small enough that the two agree)")
+    parser.add_argument("--objective", default="mean", choices=OBJECTIVES,
+                        help="what the search minimises: mean (the mean |ln(sim/paper)| over the six cells) or max "
+                        "(the largest |ln(sim/paper)|, ties broken by the mean; <= 0.223 = every cell within a "
+                        "factor 1.25)")
     parser.add_argument("--param", action="append", default=[], metavar="KEY=LOW:HIGH[:log]|KEY=A|B",
                         help="a free parameter; given once or more, these replace the default space "
                         f"({', '.join(p.key for p in DEFAULT_SPACE)})")
@@ -560,12 +612,20 @@ def calibrate(args: argparse.Namespace) -> int:
     if args.duration is not None:
         base_overrides.append(f"protocol.duration_s={float(args.duration)}")
     base_config = load_experiment_config(args.config, base_overrides)
+    for p in space:
+        # trial 0 is the base config clipped into the box: say so, or a --trials 0 re-measure silently
+        # measures another setting than the one given with --set
+        v = current_value(base_config, p)
+        if not p.choices and not p.low <= float(v) <= p.high:
+            print(f"softsmith calibrate: warning: the base value {v:g} of {p.key} is outside the box "
+                  f"[{p.low:g}, {p.high:g}]; trial 0 uses {p.from_unit(p.to_unit(v)):g}", file=sys.stderr)
     paper = paper_baseline_row()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "search.json").write_text(json.dumps({
         "space": [p.describe() for p in space], "seeds": list(seeds), "trials": args.trials, "refine": args.refine,
-        "search_seed": args.seed, "statistic": args.statistic, "config": list(args.config), "overrides": base_overrides,
+        "search_seed": args.seed, "statistic": args.statistic, "objective": args.objective,
+        "config": list(args.config), "overrides": base_overrides,
         "paper_mm": {f"{g}/{p}": paper[(g, p)] for g in GAINS for p in PHASES},
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }, indent=1))
@@ -574,23 +634,27 @@ def calibrate(args: argparse.Namespace) -> int:
     with tqdm(total=total, desc="softsmith calibrate", unit="trial", file=sys.stderr, disable=None) as bar:
         def on_trial(t: Trial) -> None:
             trials.append(t)
-            best = best_trial(trials)
-            bar.set_postfix(score=f"{t.score:.3f}", best=f"{best.score:.3f}")
+            best = best_trial(trials, args.objective)
+            if args.objective == "max":
+                bar.set_postfix(max_log=f"{t.max_log:.3f}", best=f"{best.max_log:.3f}/{best.score:.3f}")
+            else:
+                bar.set_postfix(score=f"{t.score:.3f}", best=f"{best.score:.3f}")
             bar.update(1)
             # written after every trial: an interrupted search keeps what it found
             write_trials_csv(out / "trials.csv", space, trials)
             write_runs_csv(out / "runs.csv", trials)
-            (out / "best.json").write_text(json.dumps(best_record(space, best, paper), indent=1))
+            (out / "best.json").write_text(json.dumps(best_record(space, best, paper, args.objective), indent=1))
 
         # SIGTERM ends the search like Ctrl-C: the pool is shut down on the way out, no orphaned workers
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
             with Evaluator(args.config, base_overrides, args.workers) as evaluator:
                 search(space, evaluator, base_config=base_config, seeds=seeds, paper=paper, n_random=args.trials,
-                       n_refine=args.refine, rng_seed=args.seed, statistic=args.statistic, on_trial=on_trial)
+                       n_refine=args.refine, rng_seed=args.seed, statistic=args.statistic,
+                       objective=args.objective, on_trial=on_trial)
         finally:
             signal.signal(signal.SIGTERM, previous)
-    best = best_trial(trials)
+    best = best_trial(trials, args.objective)
     print(f"best trial {best.index} ({best.stage}) over seeds {','.join(map(str, seeds))}:")
     print(format_cells(best, paper))
     print("\n".join(f"--set {o}" for o in best.overrides))

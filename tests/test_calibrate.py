@@ -6,6 +6,7 @@ import csv
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,14 +17,19 @@ from experiments.calibrate import (
     GAINS,
     PHASES,
     Param,
+    Trial,
+    best_trial,
     cell_means,
     cell_stats,
+    max_log_ratio,
+    objective_key,
     override_text,
     paper_baseline_row,
     parse_param,
     parse_seeds,
     perturb,
     score,
+    search,
     worst_cell,
 )
 from experiments.config import load_experiment_config
@@ -50,6 +56,81 @@ def test_score_is_the_mean_absolute_log_ratio():
     # 25 % off in every cell, both ways: ln(1.25) and ln(1/0.75) differ - the score is symmetric in the ratio
     assert score({k: 1.25 * v for k, v in PAPER.items()}, PAPER) == pytest.approx(math.log(1.25))
     assert worst_cell({k: 0.75 * v for k, v in PAPER.items()}, PAPER) == pytest.approx(0.25)
+
+
+def test_max_objective_is_the_largest_absolute_log_ratio():
+    factors = {("low", "transient"): 1.25, ("low", "stable"): 0.8, ("medium", "transient"): 1.0,
+               ("medium", "stable"): 1.0, ("high", "transient"): 1.1, ("high", "stable"): 0.6}
+    sim = {k: PAPER[k] * f for k, f in factors.items()}
+    # by hand: the largest of ln 1.25, ln 1.25, 0, 0, ln 1.1, |ln 0.6| is |ln 0.6| = 0.5108256
+    assert max_log_ratio(sim, PAPER) == pytest.approx(0.5108256, abs=1e-7)
+    # ... while worst_cell, |sim / paper - 1|, gives 0.4 for that cell
+    assert worst_cell(sim, PAPER) == pytest.approx(0.4)
+    # every cell within a factor 1.25 either way: max |ln| = ln 1.25 = 0.2231436; 0.75 x is outside (ln 4/3)
+    assert max_log_ratio({k: v * (1.25 if i % 2 else 0.8) for i, (k, v) in enumerate(PAPER.items())},
+                         PAPER) == pytest.approx(0.2231436, abs=1e-7)
+    assert max_log_ratio({k: 0.75 * v for k, v in PAPER.items()}, PAPER) == pytest.approx(0.2876821, abs=1e-7)
+    assert max_log_ratio(dict(PAPER), PAPER) == 0.0
+    bad = dict(PAPER)
+    bad[("low", "stable")] = math.nan
+    assert max_log_ratio(bad, PAPER) == math.inf
+    bad[("low", "stable")] = 0.0
+    assert max_log_ratio(bad, PAPER) == math.inf
+
+
+def _trial(index: int, factors: dict[tuple[str, str], float]) -> Trial:
+    sim = {k: PAPER[k] * factors.get(k, 1.0) for k in PAPER}
+    return Trial(index, "random", np.zeros(1), {}, (), score=score(sim, PAPER), worst=worst_cell(sim, PAPER),
+                 max_log=max_log_ratio(sim, PAPER))
+
+
+def test_mean_and_max_objectives_pick_different_trials():
+    # one cell a factor 2 out, five exact: mean = ln 2 / 6 = 0.1155245, max = ln 2 = 0.6931472
+    one_far = _trial(0, {("low", "stable"): 2.0})
+    # every cell a factor 1.2 out: mean = max = ln 1.2 = 0.1823216
+    all_close = _trial(1, {k: 1.2 for k in PAPER})
+    # the same max as all_close, but two cells exact: mean = 4 ln 1.2 / 6 = 0.1215477 (the tie-break)
+    fewer_off = _trial(2, {k: (1.0 if k[0] == "medium" else 1.2) for k in PAPER})
+    assert one_far.score == pytest.approx(0.1155245, abs=1e-7) and one_far.max_log == pytest.approx(0.6931472)
+    assert all_close.score == pytest.approx(0.1823216, abs=1e-7) == all_close.max_log
+    assert fewer_off.score == pytest.approx(0.1215477, abs=1e-7) and fewer_off.max_log == all_close.max_log
+    assert objective_key(one_far, "mean") == (one_far.score,)
+    assert objective_key(one_far, "max") == (one_far.max_log, one_far.score)
+    trials = [one_far, all_close, fewer_off]
+    assert best_trial(trials).index == 0 and best_trial(trials, "mean").index == 0
+    assert best_trial(trials, "max").index == 2
+    assert best_trial([all_close, fewer_off], "max").index == 2
+    with pytest.raises(ConfigError, match="valid: mean, max"):
+        best_trial(trials, "median")
+
+
+class _FakeEvaluator:
+    """Cells as a known function of the one parameter b = backlash: the low-stable cell off by a factor
+    exp(b - 0.8), the other five by exp(b - 0.2). The mean objective (|b - 0.8| + 5 |b - 0.2|) / 6 is least at
+    b = 0.2, the max objective max(|b - 0.8|, |b - 0.2|) at b = 0.5."""
+
+    def run(self, jobs):
+        rows = []
+        for j in jobs:
+            b = float(j.overrides[0].split("=")[1])
+            row = {"trial": j.trial, "gain": j.gain, "seed": j.seed, "wall_s": 0.0, "error": ""}
+            for p in PHASES:
+                shift = b - 0.8 if (j.gain, p) == ("low", "stable") else b - 0.2
+                row[p] = PAPER[(j.gain, p)] * math.exp(shift)
+            rows.append(row)
+        return rows
+
+
+@pytest.mark.parametrize(("objective", "optimum"), [("mean", 0.2), ("max", 0.5)])
+def test_the_search_moves_to_the_optimum_of_its_objective(objective, optimum):
+    space = (Param("arm.backlash_rad", 0.0, 1.0),)
+    trials = search(space, _FakeEvaluator(), base_config=SimpleNamespace(arm=SimpleNamespace(backlash_rad=0.9)),
+                    seeds=(0, 1), paper=PAPER, n_random=5, n_refine=25, rng_seed=0, objective=objective)
+    best = best_trial(trials, objective)
+    assert best.values["arm.backlash_rad"] == pytest.approx(optimum, abs=0.03)
+    b = float(best.overrides[0].split("=")[1])  # the value the runs saw (the --set text, 6 digits)
+    assert best.max_log == pytest.approx(max(abs(b - 0.8), abs(b - 0.2)), abs=1e-9)
+    assert best.score == pytest.approx((abs(b - 0.8) + 5 * abs(b - 0.2)) / 6, abs=1e-9)
 
 
 def test_a_missing_or_failed_cell_scores_infinity():
@@ -145,6 +226,7 @@ def test_tiny_search_end_to_end(tmp_path: Path, capsys):
     for t in trials:
         sim = {(r["gain"], p): float(r[f"{p}_mm"]) for r in runs if r["trial"] == t["trial"] for p in PHASES}
         assert float(t["score"]) == pytest.approx(score(sim, PAPER), abs=1e-6)
+        assert float(t["max_log_ratio"]) == pytest.approx(max_log_ratio(sim, PAPER), abs=1e-6)
         for g in GAINS:
             assert float(t[f"{g}_stable_mm"]) == pytest.approx(sim[(g, "stable")], abs=1e-4)
     best = json.loads((out / "best.json").read_text())
@@ -155,7 +237,10 @@ def test_tiny_search_end_to_end(tmp_path: Path, capsys):
     cfg = load_experiment_config((), overrides)
     assert cfg.controller.stsmc.k1[0] == pytest.approx(best["values"]["controller.stsmc.k1"], rel=1e-5)
     assert cfg.arm.backlash_rad == pytest.approx(best["values"]["arm.backlash_rad"], rel=1e-5, abs=1e-9)
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
+    # default.toml's k1 (3.02) is outside the box [1, 2]: trial 0 runs the clipped value, and says so
+    assert "of controller.stsmc.k1 is outside the box [1, 2]; trial 0 uses 2" in captured.err
     assert "[controller.stsmc]" in printed and "k1 = [" in printed and "--set arm.backlash_rad=" in printed
     search = json.loads((out / "search.json").read_text())
     assert search["seeds"] == [0] and len(search["space"]) == 2
@@ -165,6 +250,10 @@ def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys):
     assert main(["calibrate", "--param", "arm.nope=0:1", "--out", str(tmp_path)]) == 2
     assert "unknown key 'nope'" in capsys.readouterr().err
     assert main(["calibrate", "--trials", "-1", "--out", str(tmp_path)]) == 2
+    with pytest.raises(SystemExit) as exc:  # argparse's own choice check
+        main(["calibrate", "--objective", "median", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "invalid choice: 'median'" in capsys.readouterr().err
 
 
 def test_refinement_steps_stay_in_the_box_and_are_seeded():
