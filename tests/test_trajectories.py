@@ -24,6 +24,7 @@ def waypoint_csv(tmp_path):
 def all_trajectories(csv_path: str):
     return {
         "spiral_circle": TrajectoryParams(),
+        "spiral_circle/constant_speed": TrajectoryParams(spiral_law="constant_speed", phase_rad=0.4),
         "figure_eight": TrajectoryParams(name="figure_eight", omega_rad_s=0.7, phase_rad=0.3),
         "lissajous": TrajectoryParams(name="lissajous", lissajous_a=3.0, lissajous_b=2.0),
         "waypoints": TrajectoryParams(name="waypoints", csv_path=csv_path),
@@ -33,13 +34,13 @@ def all_trajectories(csv_path: str):
 
 def test_rate_is_the_derivative_of_the_pose(waypoint_csv):
     params = all_trajectories(waypoint_csv)
-    assert sorted(params) == sorted(TRAJECTORY_NAMES)
+    assert sorted({n.split("/")[0] for n in params}) == sorted(TRAJECTORY_NAMES)
     eps = 1e-6
     times = np.concatenate([np.linspace(0.013, 59.9, 97), [19.5, 20.5, 25.0]])
     for name, p in params.items():
         traj = make_trajectory(p, CENTER)
         for t in times:
-            if abs(t - p.spiral_s) < 1e-3 and name == "spiral_circle":
+            if abs(t - p.spiral_s) < 1e-3 and name.startswith("spiral_circle"):
                 continue
             r, r_dot = traj.sample(t)
             numeric = (traj.sample(t + eps)[0] - traj.sample(t - eps)[0]) / (2 * eps)
@@ -76,6 +77,50 @@ def test_paper_spiral_radius_and_phase():
     b, _ = traj.sample(30.0 + 2 * math.pi / 0.5)
     np.testing.assert_allclose(a, b, atol=1e-12)
     assert a[2] == CENTER[2]
+
+
+def test_constant_speed_spiral_keeps_the_circle_speed_and_joins_it():
+    """Oracles: |r_dot| = R |w| throughout (arc length s = v t), rho = b phi on an Archimedean spiral,
+    rho(T) = R, continuity at T, about 3.2 turns for the defaults (phi_T from s(phi_T) = v T, which
+    for large phi is ~ R phi_T / 2 = v T: phi_T ~ 2 v T / R = 20 rad)."""
+    for omega in (0.5, -0.5):
+        p = TrajectoryParams(spiral_law="constant_speed", omega_rad_s=omega, phase_rad=0.3)
+        traj = make_trajectory(p, CENTER)
+        v = 0.05 * 0.5
+        pts = []
+        for t in np.linspace(0.0, 60.0, 601):  # 0.1 s steps: index 200 is T = 20 s
+            r, r_dot = traj.sample(t)
+            assert np.linalg.norm(r_dot[:2]) == pytest.approx(v, rel=1e-9), f"speed at t={t}"
+            pts.append(r[:2] - CENTER[:2])
+        pts = np.array(pts)
+        # the path length over [0, 20] s as a polyline at 1 ms (shorter than the arc, by < 1e-4 here)
+        fine = np.array([traj.sample(t)[0][:2] for t in np.linspace(0.0, 20.0, 20001)])
+        arc = np.sum(np.linalg.norm(np.diff(fine, axis=0), axis=1))
+        assert arc == pytest.approx(v * 20.0, rel=1e-4)
+        rho = np.linalg.norm(pts, axis=1)
+        np.testing.assert_allclose(rho[200:], 0.05, rtol=1e-12)  # on the circle from T on
+        assert rho[0] == 0.0 and np.all(np.diff(rho[:201]) > 0)
+        # polar angle (unwrapped) grows by phi = rho / b with b = R / phi_T: an Archimedean spiral
+        ang = np.unwrap(np.arctan2(pts[1:201, 1], pts[1:201, 0]))
+        phi = np.sign(omega) * (ang - 0.3)
+        phi_end = phi[-1]
+        assert 19.0 < phi_end < 20.5  # ~3.2 turns
+        np.testing.assert_allclose(rho[1:201], 0.05 * phi / phi_end, rtol=1e-6, atol=1e-9)
+        left, _ = traj.sample(20.0 - 1e-9)
+        right, v_right = traj.sample(20.0)
+        np.testing.assert_allclose(left, right, atol=1e-10)
+        assert np.linalg.norm(v_right[:2]) == pytest.approx(v, rel=1e-12)
+
+
+def test_constant_speed_spiral_needs_a_rate_and_a_long_enough_build_up():
+    with pytest.raises(ConfigError, match="omega_rad_s != 0"):
+        TrajectoryParams(spiral_law="constant_speed", omega_rad_s=0.0)
+    with pytest.raises(ConfigError, match="spiral_law 'fast' unknown; valid: constant_rate, constant_speed"):
+        TrajectoryParams(spiral_law="fast")
+    with pytest.raises(ConfigError, match="constant-speed spiral needs"):
+        make_trajectory(TrajectoryParams(spiral_law="constant_speed", omega_rad_s=0.01, spiral_s=20.0), CENTER)
+    # the default law is the paper's literal one (constant angular rate)
+    assert TrajectoryParams().spiral_law == "constant_rate"
 
 
 def test_height_offset_and_before_start(waypoint_csv):

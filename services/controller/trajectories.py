@@ -13,6 +13,17 @@ T = spiral_s, p0 = phase_rad:
 
       r_xy = c_xy + rho(t) [cos th, sin th],   r_dot_xy = rho'(t) [cos th, sin th] + rho(t) w [-sin th, cos th]
 
+  ``spiral_law = "constant_speed"`` reads the build-up the other way the paper's words allow ("the circle
+  diameter gradually increased from zero"): an Archimedean spiral rho = b phi traversed at the circle's
+  own tip speed v = R |w|, so the arm moves as fast during the build-up as on the circle. The paper's
+  No-Pred error (Table II: the predict-zero change over the delay, i.e. the tip's displacement in 0.14 s
+  in the learning runs) is the same in both phases at every gain (4.26 / 4.24, 5.40 / 5.38, 7.54 / 7.49
+  mm), which a build-up at constant angular rate (slower near the centre) does not give: in the sim it
+  is ~0.7x the stable value at low gain. The arc length s(phi) = (b/2)(phi sqrt(1 + phi^2) + asinh phi)
+  is inverted for s = v t (Newton); b = R / phi_T with s(phi_T) = v T (phi_T ~ 20 rad, 3.2 turns, for the
+  defaults). The angle is th = sign(w) phi + p0 for t < T and th = sign(w) phi_T + w (t - T) + p0 after:
+  position and speed are continuous at T (the radial rate b phi' = 1.25 mm/s drops to 0 there);
+  ``omega_rad_s`` must not be 0.
 - ``figure_eight`` (Gerono lemniscate; p0 = 0 starts at the centre): with th = w t + p0,
   x = R sin th, y = (R/2) sin 2 th.
 - ``lissajous``: x = R sin(a w t + p0), y = R sin(b w t), a, b = lissajous_a, lissajous_b (p0 = 0 starts
@@ -43,6 +54,7 @@ from common.errors import ConfigError, InputError
 
 TRAJECTORY_NAMES = ("spiral_circle", "figure_eight", "lissajous", "waypoints", "hold")
 WAYPOINT_COLUMNS = ("t_s", "x_m", "y_m", "z_m")
+SPIRAL_LAWS = ("constant_rate", "constant_speed")
 
 
 @dataclass(frozen=True)
@@ -50,6 +62,7 @@ class TrajectoryParams:
     """Reference settings; see the module docstring for each trajectory's equations."""
 
     name: str = "spiral_circle"
+    spiral_law: str = "constant_rate"
     radius_m: float = 0.05
     omega_rad_s: float = 0.5
     spiral_s: float = 20.0
@@ -72,6 +85,10 @@ class TrajectoryParams:
         for key in ("height_offset_m", "phase_rad", "lissajous_a", "lissajous_b"):
             if not math.isfinite(getattr(self, key)):
                 raise ConfigError(f"trajectory.{key} must be finite, got {getattr(self, key)!r}")
+        if self.spiral_law not in SPIRAL_LAWS:
+            raise ConfigError(f"trajectory.spiral_law {self.spiral_law!r} unknown; valid: {', '.join(SPIRAL_LAWS)}")
+        if self.name == "spiral_circle" and self.spiral_law == "constant_speed" and self.omega_rad_s == 0:
+            raise ConfigError("trajectory.spiral_law = 'constant_speed' needs omega_rad_s != 0 (the speed is R |w|)")
         if self.name == "waypoints" and not self.csv_path:
             raise ConfigError("trajectory.csv_path is required for name = 'waypoints'")
 
@@ -106,8 +123,55 @@ class Trajectory:
         return r, r_dot
 
 
+def archimedes_arc_m(b_m: float, phi: float) -> float:
+    """Arc length of rho = b phi from phi = 0: s = (b / 2)(phi sqrt(1 + phi^2) + asinh phi)."""
+    return 0.5 * b_m * (phi * math.sqrt(1.0 + phi * phi) + math.asinh(phi))
+
+
+def _solve_increasing(fn, target: float, lo: float, hi: float) -> float:
+    """x in [lo, hi] with fn(x) = target for an increasing fn (bisection to 1e-13 relative)."""
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if fn(mid) < target:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-13 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
 class SpiralCircle(Trajectory):
+    def __init__(self, params: TrajectoryParams, center_pose: np.ndarray) -> None:
+        super().__init__(params, center_pose)
+        self._constant_speed = params.spiral_law == "constant_speed" and params.radius_m > 0
+        if self._constant_speed:
+            R, T = params.radius_m, params.spiral_s
+            self._speed_m_s = R * abs(params.omega_rad_s)
+            # phi_T from s(phi_T) = v T with b = R / phi_T: (R / (2 phi)) (phi sqrt(1 + phi^2) + asinh phi)
+            # grows with phi (from R at phi -> 0); a build-up shorter than the radius has no such spiral
+            arc_m = self._speed_m_s * T
+            if arc_m <= R:
+                raise ConfigError(f"trajectory: a constant-speed spiral needs R |w| spiral_s > R "
+                                  f"(got {arc_m:g} m against radius {R:g} m)")
+            self._phi_end = _solve_increasing(lambda ph: archimedes_arc_m(R / ph, ph), arc_m, 1e-9,
+                                              2.0 * arc_m / R + 2.0)
+            self._b_m = R / self._phi_end
+
+    def _phi(self, arc_m: float) -> float:
+        """phi with s(phi) = arc_m (Newton from the large-phi guess sqrt(2 s / b), kept in [0, phi_T])."""
+        b = self._b_m
+        phi = min(math.sqrt(2.0 * arc_m / b), self._phi_end)
+        for _ in range(50):
+            step = (archimedes_arc_m(b, phi) - arc_m) / (b * math.sqrt(1.0 + phi * phi))
+            phi = min(max(phi - step, 0.0), self._phi_end)
+            if abs(step) < 1e-14 * max(1.0, phi):
+                break
+        return phi
+
     def _planar(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._constant_speed:
+            return self._planar_constant_speed(t_s)
         p = self.params
         th = p.omega_rad_s * t_s + p.phase_rad
         if t_s < p.spiral_s:
@@ -118,6 +182,22 @@ class SpiralCircle(Trajectory):
         w = p.omega_rad_s
         return (np.array([rho * c, rho * s, 0.0]),
                 np.array([rho_dot * c - rho * w * s, rho_dot * s + rho * w * c, 0.0]))
+
+    def _planar_constant_speed(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """rho = b phi, th = sign(w) phi + p0 with s(phi) = v t (module docstring), then the circle."""
+        p = self.params
+        sign = 1.0 if p.omega_rad_s > 0 else -1.0
+        if t_s < p.spiral_s:
+            phi = self._phi(self._speed_m_s * t_s)
+            phi_dot = self._speed_m_s / (self._b_m * math.sqrt(1.0 + phi * phi))  # v / (ds/dphi)
+            rho, rho_dot, th, th_dot = self._b_m * phi, self._b_m * phi_dot, sign * phi + p.phase_rad, sign * phi_dot
+        else:
+            rho, rho_dot = p.radius_m, 0.0
+            th = sign * self._phi_end + p.omega_rad_s * (t_s - p.spiral_s) + p.phase_rad
+            th_dot = p.omega_rad_s
+        c, s = math.cos(th), math.sin(th)
+        return (np.array([rho * c, rho * s, 0.0]),
+                np.array([rho_dot * c - rho * th_dot * s, rho_dot * s + rho * th_dot * c, 0.0]))
 
 
 class FigureEight(Trajectory):
