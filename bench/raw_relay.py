@@ -41,9 +41,10 @@ def main(argv: list[str] | None = None) -> int:
         def relay(sample: zenoh.Sample) -> None:
             pub.put(sample.payload.to_bytes() + struct.pack("<q", time.time_ns()))
 
-        session.declare_subscriber(args.key_in, zenoh.handlers.Callback(relay, indirect=False))
+        sub = session.declare_subscriber(args.key_in, zenoh.handlers.Callback(relay, indirect=False))
         while not stop.wait(0.1):
             pass
+        sub.undeclare()
         time.sleep(0.01)
     return 0
 
