@@ -35,8 +35,9 @@ Semantics (both implementations):
   receive thread and no wake-up of the service loop; the samples are taken when the loop passes anyway
   (another subscription woke it, or its ``idle_wait_s`` deadline), and ``wait`` polls. For streams
   nobody waits on: the recorder's (it writes in batches every few ms), the applied command beside the
-  pose that follows it. Measured in lockstep (``softsmith up --lockstep``, recorder on): the recorder
-  alone without wake-ups took the stack from ~300 to ~370 ticks/s.
+  pose that follows it. Measured in lockstep (``softsmith up --lockstep``, recorder on) while other jobs
+  loaded both cores: the recorder alone without wake-ups took the stack from ~300 to ~370 ticks/s (on a
+  quiet machine the gain is smaller: see ``common.service``).
 - ``set_arrival_handler(fn)`` (ZenohBus): the wake-up callback of a waking subscription also calls
   ``fn()`` on Zenoh's receive thread, and sets the activity flag only when ``fn`` returns True. This is
   the one exception to "no user code on a Zenoh thread": :func:`common.service.serve` uses it to run a

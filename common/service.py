@@ -34,8 +34,11 @@ and the stop. Why: each hop of the lockstep chain sim -> predictor -> controller
 thread hand-off (event, futex wake-up, GIL hand-over) on top of Zenoh's receive callback, which on
 this 2-core VM, with five processes competing, was about a tenth of a millisecond per hop and more
 under load (a raw three-process Zenoh ring: ~2500 round trips/s passing in the callback against
-1200-2100 through a woken thread). Not for the viewer or the recorder: a long pass on the receive
-thread holds up that session's other samples.
+1200-2100 through a woken thread). What it bought, ``bench/bench_loop.py`` in A/B against the loop
+before it (with the non-waking subscriptions of :mod:`common.bus`): with other jobs on both cores,
+lockstep 180-310 -> 400-415 ticks/s and the predictor path's round trip 4.4 -> 3.6 ms; on a quiet
+machine lockstep +6 % and the p99 latency -20 %, the median within the noise. Not for the viewer or the
+recorder: a long pass on the receive thread holds up that session's other samples.
 
 A ``get`` with a payload on the config queryable is a write: the payload (a JSON object) goes to the
 service's ``configure(changes)`` if it has one (runtime switches such as the sim's fault injection),

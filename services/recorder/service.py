@@ -6,7 +6,7 @@ sample with the drain time as log time (so log times are late by up to that peri
 carries its publisher's ``stamp_ns``). The subscription does not wake the loop (``wake=False``): waking
 the recorder on each of the ~5 messages per tick, with a callback per sample on Zenoh's receive thread,
 took CPU that the lockstep chain sim -> predictor -> controller needs on a 2-core machine (lockstep
-~300 -> ~370 ticks/s without those wake-ups, ``bench/bench_loop.py``). Its status (``recorder/config``
+~300 -> ~370 ticks/s without those wake-ups while other jobs loaded both cores). Its status (``recorder/config``
 query) reports how many messages it wrote, per key, so the launcher can wait until everything published
 has been recorded before it stops the run.
 
