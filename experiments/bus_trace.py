@@ -24,8 +24,11 @@ from experiments.trace import Trace
 
 def trace_from_messages(
     items: Iterable[tuple[str, bytes]], *, topics: Topics, meta: dict, delay_ticks: int, dt_s: float,
-    allow_gaps: bool = False,
+    allow_gaps: bool = False, max_ticks: int | None = None,
 ) -> Trace:
+    """The run's trace from its recorded messages: tick k needs a pose, a command and a controller state
+    (``allow_gaps``: real time, an unanswered tick holds the previous command); messages of ticks
+    ``>= max_ticks`` (when given: the run's length) are not part of the run and are left out."""
     poses: dict[int, np.ndarray] = {}
     commands: dict[int, np.ndarray] = {}
     applied: dict[int, np.ndarray] = {}
@@ -40,6 +43,10 @@ def trace_from_messages(
             continue
         m = counter.decode_any(payload)
         if m is None:
+            continue
+        if max_ticks is not None and m.tick >= max_ticks:
+            # not a tick of the run: e.g. the pose x_n a tracker reports after the last tick, before it
+            # hears the stop (with emulated devices), and the controller's answer to it
             continue
         if kind == "pose" and isinstance(m, msg.Pose):
             poses[m.tick] = m.to_vector()

@@ -343,7 +343,7 @@ def up(args: argparse.Namespace) -> int:
     meta["security"] = "tls+acl" if secure else "none"
     items = ((key, payload) for key, _t, payload in read_mcap(run_dir / "run.mcap"))
     trace = trace_from_messages(items, topics=topics, meta=meta, delay_ticks=config.arm.delay_ticks, dt_s=dt_s,
-                                allow_gaps=not args.lockstep)
+                                allow_gaps=not args.lockstep, max_ticks=n_ticks)
     trace.save(run_dir / "trace.npz")
     metrics = metrics_of(trace)
     sim_status = next((c.status for c in stack.children if c.name == "sim"), {})

@@ -81,3 +81,22 @@ def test_controller_falls_back_when_the_predictor_is_silent():
     modes = [msg.decode(p, msg.ControllerState).mode for _k, p in states.drain()]
     assert modes == ["none"] * n_ticks
     assert cs.CORRECTION_WAIT_S < 0.02  # the fallback happens within one tick
+
+
+def test_trace_leaves_out_the_ticks_after_the_run():
+    """A tracker may report x_n after the run's last tick n - 1 (before it hears the stop) and the
+    controller answers it: with max_ticks = n that tick is not in the trace; without, it would be."""
+    topics = Topics("t0")
+    x = np.array([0.01, 0.02, -0.3, 0.0, 0.0, 0.0])
+    items = []
+    for k in range(6):
+        items.append((topics.pose, msg.encode(msg.Pose.from_vector(k, 0, x + k * 1e-3))))
+        items.append((topics.servo_command, msg.encode(msg.ServoCommand(k, 0, np.full(6, 3.0)))))
+        items.append((topics.controller_state, msg.encode(
+            msg.ControllerState(k, 0, x, np.zeros(6), x, "baseline"))))
+    meta = {"method": "baseline", "gain": "low", "seed": 0, "transient_end_s": 22.3}
+    kwargs = dict(topics=topics, meta=meta, delay_ticks=2, dt_s=0.02, allow_gaps=True)
+    assert len(trace_from_messages(items, **kwargs)) == 6
+    cut = trace_from_messages(items, **kwargs, max_ticks=5)
+    assert len(cut) == 5
+    np.testing.assert_allclose(cut.pose[4], x + 4e-3, atol=1e-12)
