@@ -13,8 +13,8 @@ command older than k is used instead and counted (``applied_late``). The applied
 the loop (``Bus.queue(..., wake=False)``): it is drained when a pose arrives (the sim publishes u_{k-1}
 just before x_k on the same connection, so it is normally there already); a pose still waiting for it
 in lockstep re-polls every ``APPLIED_POLL_S``. That saves one loop wake-up per tick on the lockstep
-chain. A pose seen twice (the lockstep sim
-re-sends when it hears nothing) gets its correction again, unchanged.
+chain. A pose seen twice (the lockstep sim re-sends when it hears nothing) gets its correction again,
+unchanged.
 
 Fault tolerance:
 
