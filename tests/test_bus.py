@@ -77,21 +77,6 @@ def warm_up(pub, receive: Callable[[], object]) -> None:
         assert time.monotonic() < deadline, "no probe arrived"
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(
-        target=run_router, args=([endpoint], stop), kwargs={"ready": ready}, daemon=True
-    )
-    thread.start()
-    assert ready.wait(DEADLINE_S), "router did not start"
-    yield endpoint
-    stop.set()
-    thread.join(DEADLINE_S)
-    assert not thread.is_alive()
-
-
 @pytest.fixture(params=["zenoh", "memory"])
 def new_bus(request) -> Iterator[Callable[[], Bus]]:
     """Factory of bus sessions that can talk to each other; all are closed at the end."""

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import re
-import threading
 from pathlib import Path
 
 import pytest
@@ -22,7 +21,6 @@ import pytest
 from common import cli
 from common.bus import BusConfig, ZenohBus, check_endpoint, zenoh_config_entries
 from common.errors import ConfigError
-from common.router import run_router
 from common.topics import Topics
 from experiments.launcher import free_port, stack_zenoh_config
 
@@ -398,20 +396,6 @@ def test_dockerfile_installs_the_project_and_runs_softsmith():
 
 
 # --- softsmith alive, for real -----------------------------------------------------------------------
-
-
-@pytest.fixture
-def router():
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(target=run_router, args=([endpoint], stop), kwargs={"ready": ready},
-                              daemon=True)
-    thread.start()
-    assert ready.wait(10.0)
-    yield endpoint
-    stop.set()
-    thread.join(10.0)
 
 
 def test_alive_checks_the_router_and_the_tokens(router, capsys):

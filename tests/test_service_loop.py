@@ -12,13 +12,9 @@ import threading
 import time
 from typing import Any
 
-import pytest
-
 from common.bus import BusConfig, MemoryBus, ZenohBus
-from common.router import run_router
 from common.service import MAX_ARRIVAL_PASSES, ArrivalPasses, serve
 from common.topics import Topics
-from experiments.launcher import free_port
 
 DEADLINE_S = 10.0
 ROBOT = "looptest"
@@ -122,19 +118,6 @@ def test_arrival_hands_an_exception_to_the_main_loop() -> None:
     assert passes() is True
     assert isinstance(passes.error, ValueError)
     assert not passes.lock.locked()
-
-
-@pytest.fixture(scope="module")
-def router():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(target=run_router, args=([endpoint], stop), kwargs={"ready": ready}, daemon=True)
-    thread.start()
-    assert ready.wait(DEADLINE_S), "router did not start"
-    yield endpoint
-    stop.set()
-    thread.join(DEADLINE_S)
-    assert not thread.is_alive()
 
 
 def _serve_in_thread(bus_config: BusConfig, make: Any) -> tuple[threading.Thread, threading.Event, dict]:
