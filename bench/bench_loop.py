@@ -26,6 +26,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -41,103 +43,103 @@ from services.sim.arm import Arm
 N_TICKS = 1000
 
 
+@contextmanager
+def _router_stack() -> Iterator[Stack]:
+    """A router on a free loopback port, its run folder temporary; every child is stopped on the way out."""
+    with tempfile.TemporaryDirectory() as tmp:
+        port = free_port()
+        stack = Stack(Path(tmp), port, "bench")
+        try:
+            stack.start("router", ["router", "--listen", stack.endpoint])
+            assert wait_port(port, 20)
+            yield stack
+        finally:
+            stack.stop()
+
+
 def _latency(path: str) -> tuple[np.ndarray, np.ndarray]:
     """(pose published -> command published, pose published -> command received) in ms over the
     real-time ticks for ``path``: "predictor" (controller + predictor), "controller" (controller alone)
     or "echo" (the floor); NaN where no command came."""
     config = load_experiment_config()
-    with tempfile.TemporaryDirectory() as tmp:
-        port = free_port()
-        stack = Stack(Path(tmp), port, "bench")
-        try:
-            stack.start("router", ["router", "--listen", stack.endpoint])
-            assert wait_port(port, 20)
-            ctl = ["controller", "--robot", "bench", "--gain", "medium"]
-            if path == "echo":
-                names = ["echo"]
-                stack.start("echo", ["--robot", "bench"], module="bench.echo_service")
-            elif path == "predictor":
-                names = ["controller", "predictor"]
-                stack.start("predictor", ["predictor", "--robot", "bench", "--method", "ldn3"])
-                stack.start("controller", ctl)
-            else:
-                names = ["controller"]
-                stack.start("controller", [*ctl, "--baseline"])
-            topics = Topics("bench")
-            with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
-                assert bus.wait_alive([topics.alive(n) for n in names], 90), "services did not come up"
-                commands = bus.queue(topics.servo_command, 4096)
-                pose_pub = bus.publisher(topics.pose, express=True)
-                applied_pub = bus.publisher(topics.servo_applied, express=True)
-                arm = Arm(config.arm, seed=0)
-                x = arm.reset()
-                lat = np.full(N_TICKS, np.nan)
-                published = np.full(N_TICKS, np.nan)
-                u = arm.initial_command_rad
-                next_t = time.monotonic()
-                for k in range(N_TICKS):
-                    next_t += 0.02
-                    if k > 0:
-                        applied_pub.put(msg.encode(msg.ServoApplied(k - 1, time.time_ns(), u)))
-                    t0 = time.perf_counter()
-                    pose_ns = time.time_ns()
-                    pose_pub.put(msg.encode(msg.Pose.from_vector(k, pose_ns, x)))
-                    got = None
-                    while got is None and time.perf_counter() - t0 < 0.019:
-                        for _key, p in commands.wait(0.019 - (time.perf_counter() - t0)):
-                            m = msg.decode(p, msg.ServoCommand)
-                            if m.tick == k:
-                                got = m
-                    if got is not None:
-                        lat[k] = time.perf_counter() - t0
-                        published[k] = (got.stamp_ns - pose_ns) / 1e9
-                        u = got.goal_rad
-                    x = arm.step(u).pose
-                    time.sleep(max(0.0, next_t - time.monotonic()))
-            return published[50:] * 1e3, lat[50:] * 1e3  # the first second warms up the routes
-        finally:
-            stack.stop()
+    with _router_stack() as stack:
+        ctl = ["controller", "--robot", "bench", "--gain", "medium"]
+        if path == "echo":
+            names = ["echo"]
+            stack.start("echo", ["--robot", "bench"], module="bench.echo_service")
+        elif path == "predictor":
+            names = ["controller", "predictor"]
+            stack.start("predictor", ["predictor", "--robot", "bench", "--method", "ldn3"])
+            stack.start("controller", ctl)
+        else:
+            names = ["controller"]
+            stack.start("controller", [*ctl, "--baseline"])
+        topics = Topics("bench")
+        with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
+            assert bus.wait_alive([topics.alive(n) for n in names], 90), "services did not come up"
+            commands = bus.queue(topics.servo_command, 4096)
+            pose_pub = bus.publisher(topics.pose, express=True)
+            applied_pub = bus.publisher(topics.servo_applied, express=True)
+            arm = Arm(config.arm, seed=0)
+            x = arm.reset()
+            lat = np.full(N_TICKS, np.nan)
+            published = np.full(N_TICKS, np.nan)
+            u = arm.initial_command_rad
+            next_t = time.monotonic()
+            for k in range(N_TICKS):
+                next_t += 0.02
+                if k > 0:
+                    applied_pub.put(msg.encode(msg.ServoApplied(k - 1, time.time_ns(), u)))
+                t0 = time.perf_counter()
+                pose_ns = time.time_ns()
+                pose_pub.put(msg.encode(msg.Pose.from_vector(k, pose_ns, x)))
+                got = None
+                while got is None and time.perf_counter() - t0 < 0.019:
+                    for _key, p in commands.wait(0.019 - (time.perf_counter() - t0)):
+                        m = msg.decode(p, msg.ServoCommand)
+                        if m.tick == k:
+                            got = m
+                if got is not None:
+                    lat[k] = time.perf_counter() - t0
+                    published[k] = (got.stamp_ns - pose_ns) / 1e9
+                    u = got.goal_rad
+                x = arm.step(u).pose
+                time.sleep(max(0.0, next_t - time.monotonic()))
+        return published[50:] * 1e3, lat[50:] * 1e3  # the first second warms up the routes
 
 
 def _raw_latency() -> tuple[np.ndarray, np.ndarray]:
     """The same measurement through two raw Zenoh relays (``bench/raw_relay.py``: re-publish from the
     subscriber callback, no softsmith code): the bus-only floor of the predictor path's two hops."""
-    with tempfile.TemporaryDirectory() as tmp:
-        port = free_port()
-        stack = Stack(Path(tmp), port, "bench")
-        try:
-            stack.start("router", ["router", "--listen", stack.endpoint])
-            assert wait_port(port, 20)
-            keys = ("bench/raw/pose", "bench/raw/correction", "bench/raw/command")
-            for name, key_in, key_out in (("relay1", keys[0], keys[1]), ("relay2", keys[1], keys[2])):
-                stack.start(name, ["--connect", stack.endpoint, "--in", key_in, "--out", key_out],
-                            module="bench.raw_relay")
-            with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
-                replies = bus.queue(keys[2], 4096)
-                pub = bus.publisher(keys[0], express=True)
-                deadline = time.monotonic() + 60
-                while not replies.wait(0.1):  # the relays are up and their routes settled
-                    assert time.monotonic() < deadline, "raw relays did not answer"
-                    pub.put(struct.pack("<q", 0))
-                time.sleep(0.2)
-                replies.drain()
-                lat = np.full(N_TICKS, np.nan)
-                published = np.full(N_TICKS, np.nan)
-                next_t = time.monotonic()
-                for k in range(N_TICKS):
-                    next_t += 0.02
-                    t0 = time.perf_counter()
-                    pose_ns = time.time_ns()
-                    pub.put(struct.pack("<q", pose_ns))
-                    for _key, payload in replies.wait(0.019):
-                        sent_ns, _, out_ns = struct.unpack("<qqq", payload)
-                        if sent_ns == pose_ns:
-                            lat[k] = time.perf_counter() - t0
-                            published[k] = (out_ns - pose_ns) / 1e9
-                    time.sleep(max(0.0, next_t - time.monotonic()))
-            return published[50:] * 1e3, lat[50:] * 1e3
-        finally:
-            stack.stop()
+    with _router_stack() as stack:
+        keys = ("bench/raw/pose", "bench/raw/correction", "bench/raw/command")
+        for name, key_in, key_out in (("relay1", keys[0], keys[1]), ("relay2", keys[1], keys[2])):
+            stack.start(name, ["--connect", stack.endpoint, "--in", key_in, "--out", key_out],
+                        module="bench.raw_relay")
+        with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
+            replies = bus.queue(keys[2], 4096)
+            pub = bus.publisher(keys[0], express=True)
+            deadline = time.monotonic() + 60
+            while not replies.wait(0.1):  # the relays are up and their routes settled
+                assert time.monotonic() < deadline, "raw relays did not answer"
+                pub.put(struct.pack("<q", 0))
+            time.sleep(0.2)
+            replies.drain()
+            lat = np.full(N_TICKS, np.nan)
+            published = np.full(N_TICKS, np.nan)
+            next_t = time.monotonic()
+            for k in range(N_TICKS):
+                next_t += 0.02
+                t0 = time.perf_counter()
+                pose_ns = time.time_ns()
+                pub.put(struct.pack("<q", pose_ns))
+                for _key, payload in replies.wait(0.019):
+                    sent_ns, _, out_ns = struct.unpack("<qqq", payload)
+                    if sent_ns == pose_ns:
+                        lat[k] = time.perf_counter() - t0
+                        published[k] = (out_ns - pose_ns) / 1e9
+                time.sleep(max(0.0, next_t - time.monotonic()))
+        return published[50:] * 1e3, lat[50:] * 1e3
 
 
 def _lockstep_rate() -> tuple[float, float]:
