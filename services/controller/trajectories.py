@@ -20,9 +20,10 @@ T = spiral_s, p0 = phase_rad:
   in the learning runs) is the same in both phases at every gain (4.26 / 4.24, 5.40 / 5.38, 7.54 / 7.49
   mm), which a build-up at constant angular rate (slower near the centre) does not give: in the sim it
   is ~0.7x the stable value at low gain. The arc length s(phi) = (b/2)(phi sqrt(1 + phi^2) + asinh phi)
-  is inverted for s = v t (Newton); b = R / phi_T with s(phi_T) = v T (phi_T ~ 20 rad, 3.2 turns, for the
-  defaults). The angle is th = sign(w) phi + p0 for t < T and th = sign(w) phi_T + w (t - T) + p0 after:
-  position and speed are continuous at T (the radial rate b phi' = 1.25 mm/s drops to 0 there);
+  is inverted for s = v t (Newton); b = R / phi_T with s(phi_T) = v T (Brent's method; phi_T ~ 20 rad,
+  3.2 turns, for the defaults). The angle is th = sign(w) phi + p0 for t < T and
+  th = sign(w) phi_T + w (t - T) + p0 after: position and speed are continuous at T (the radial rate
+  b phi' = 1.25 mm/s drops to 0 there);
   ``omega_rad_s`` must not be 0.
 - ``figure_eight`` (Gerono lemniscate; p0 = 0 starts at the centre): with th = w t + p0,
   x = R sin th, y = (R/2) sin 2 th.
@@ -49,6 +50,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.interpolate import CubicSpline
+from scipy.optimize import brentq
 
 from common.errors import ConfigError, InputError
 
@@ -128,19 +130,6 @@ def archimedes_arc_m(b_m: float, phi: float) -> float:
     return 0.5 * b_m * (phi * math.sqrt(1.0 + phi * phi) + math.asinh(phi))
 
 
-def _solve_increasing(fn, target: float, lo: float, hi: float) -> float:
-    """x in [lo, hi] with fn(x) = target for an increasing fn (bisection to 1e-13 relative)."""
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if fn(mid) < target:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo <= 1e-13 * max(1.0, hi):
-            break
-    return 0.5 * (lo + hi)
-
-
 class SpiralCircle(Trajectory):
     def __init__(self, params: TrajectoryParams, center_pose: np.ndarray) -> None:
         super().__init__(params, center_pose)
@@ -154,8 +143,9 @@ class SpiralCircle(Trajectory):
             if arc_m <= R:
                 raise ConfigError(f"trajectory: a constant-speed spiral needs R |w| spiral_s > R "
                                   f"(got {arc_m:g} m against radius {R:g} m)")
-            self._phi_end = _solve_increasing(lambda ph: archimedes_arc_m(R / ph, ph), arc_m, 1e-9,
-                                              2.0 * arc_m / R + 2.0)
+            # bracket: the left side tends to R < v T, and it is >= R phi / 2, so phi = 2 v T / R + 2 is past it
+            self._phi_end = brentq(lambda ph: archimedes_arc_m(R / ph, ph) - arc_m, 1e-9, 2.0 * arc_m / R + 2.0,
+                                   xtol=1e-14, rtol=1e-13)
             self._b_m = R / self._phi_end
 
     def _phi(self, arc_m: float) -> float:
