@@ -250,23 +250,26 @@ def serve(
                 raise arrival.error
             if wait_s > 0.0:
                 bus.wait_activity(wait_s)
-        if arrival is not None:
-            bus.set_arrival_handler(None)
-            arrival.service = None
+        _detach(bus, arrival)
         with lock:
             bus.poll_queries()
             token.close()
         log.info("%s: stopping (%s)", service.name, json.dumps(service.status()))
         return service
     finally:
-        if arrival is not None:
-            bus.set_arrival_handler(None)
-            arrival.service = None
+        _detach(bus, arrival)  # also when the loop raised
         if service is not None:
             with lock:
                 service.close()
         if own_bus:
             bus.close()
+
+
+def _detach(bus: Bus, arrival: ArrivalPasses | None) -> None:
+    """No more passes on the receive thread (idempotent): the stop's last steps run on the main thread."""
+    if arrival is not None:
+        bus.set_arrival_handler(None)
+        arrival.service = None
 
 
 def _config_query(service: Service, payload: bytes | None) -> bytes:
