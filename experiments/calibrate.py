@@ -62,6 +62,9 @@ import numpy as np
 
 from common.errors import ConfigError
 
+if typing.TYPE_CHECKING:
+    from experiments.identification import IdentificationParams
+
 GAINS = ("low", "medium", "high")
 PHASES = ("transient", "stable")
 MAX_WORKERS = 2  # the machine has two cores shared with real-time benchmarks
@@ -152,6 +155,11 @@ def worst_cell(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, s
 
 # ---------------------------------------------------------------------------------------------------------
 # the parameter space
+
+#: arm settings the identified model does not depend on: the model's recipe overrides them
+#: (:data:`experiments.identification.MODEL_RECIPE_OVERRIDES`), or they act only after identification
+_MODEL_INDEPENDENT_ARM_KEYS = frozenset({"arm.backlash_rad", "arm.damping_ratio", "arm.servo_lower_rad",
+                                         "arm.servo_upper_rad"})
 
 
 @dataclass(frozen=True)
@@ -321,19 +329,64 @@ class Trial:
     values: dict[str, float | str]
     overrides: tuple[str, ...]
     runs: list[dict[str, Any]] = field(default_factory=list)
+    model_path: str = ""  # with --identify: the model identified on this trial's arm
     cells: dict[tuple[str, str], tuple[float, float, int]] = field(default_factory=dict)
     score: float = math.inf
     worst: float = math.inf
     max_log: float = math.inf
 
 
+class ModelPerArm:
+    """``--identify``: the controller's SINDYc model of each trial's own arm, as the lab would identify it.
+
+    A trial that changes the arm's mechanics (stiffness, pretension, masses, ...) changes what the shipped
+    model was identified on; running the controller with that model would calibrate the model's mismatch
+    along with the arm. With this, each trial's arm - the base config plus the trial's overrides plus
+    :data:`experiments.identification.MODEL_RECIPE_OVERRIDES`, the recipe of the shipped model - is excited
+    and identified with the default excitation (:func:`experiments.identification.identify_arm`), and the
+    trial's runs load that model (a ``model.path`` override). Arms equal after the recipe (e.g. trials that
+    differ only in backlash or gains) share one model; the files go to ``folder``. The base trial of the
+    shipped arm re-identifies the shipped model itself (to the bit: ``tests/test_shipped_model.py``).
+    """
+
+    def __init__(self, config_paths: Sequence[str], base_overrides: Sequence[str], folder: Path,
+                 params: IdentificationParams | None = None) -> None:
+        from experiments.identification import IdentificationParams
+
+        self.config_paths = tuple(config_paths)
+        self.base_overrides = tuple(base_overrides)
+        self.folder = Path(folder)
+        self.params = params or IdentificationParams()  # the default excitation: the shipped model's
+        self.identified = 0
+        self._paths: dict[str, Path] = {}
+
+    def model_path(self, trial_overrides: Sequence[str]) -> Path:
+        """The model file of the arm of ``trial_overrides`` (identified on first use; raises what the
+        identification raises)."""
+        from experiments.config import load_experiment_config
+        from experiments.identification import MODEL_RECIPE_OVERRIDES, identify_arm
+
+        arm = load_experiment_config(self.config_paths,
+                                     (*self.base_overrides, *trial_overrides, *MODEL_RECIPE_OVERRIDES)).arm
+        key = repr(arm)
+        if key not in self._paths:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            path = self.folder / f"model_{len(self._paths):04d}.json"
+            identify_arm(arm, self.params).model.save(path)
+            self.identified += 1
+            self._paths[key] = path
+        return self._paths[key]
+
+
 class Evaluator:
     """Runs the jobs of a trial on a pool of at most 2 spawned workers (or in process with workers=1)."""
 
-    def __init__(self, config_paths: Sequence[str], base_overrides: Sequence[str], workers: int) -> None:
+    def __init__(self, config_paths: Sequence[str], base_overrides: Sequence[str], workers: int,
+                 models: ModelPerArm | None = None) -> None:
         self.config_paths = tuple(config_paths)
         self.base_overrides = tuple(base_overrides)
         self.workers = max(1, min(int(workers), MAX_WORKERS))
+        self.models = models
         self._pool: ProcessPoolExecutor | None = None
 
     def __enter__(self) -> Evaluator:
@@ -365,7 +418,18 @@ class Evaluator:
 
 def evaluate(trial: Trial, evaluator: Evaluator, seeds: Sequence[int], paper: dict[tuple[str, str], float],
              statistic: str = "mean") -> Trial:
-    jobs = [RunJob(trial.index, g, s, trial.overrides) for g in GAINS for s in seeds]
+    overrides = trial.overrides
+    if evaluator.models is not None:
+        try:
+            trial.model_path = str(evaluator.models.model_path(trial.overrides))
+        except Exception as exc:  # an arm the identification refuses is a bad trial, not a crash of the search
+            trial.runs = [{"trial": trial.index, "gain": g, "seed": s, "transient": None, "stable": None,
+                           "wall_s": math.nan, "error": f"identification: {type(exc).__name__}: {exc}"}
+                          for g in GAINS for s in seeds]
+            trial.cells = {}
+            return trial
+        overrides = (*overrides, f"model.path={trial.model_path}")
+    jobs = [RunJob(trial.index, g, s, overrides) for g in GAINS for s in seeds]
     trial.runs = evaluator.run(jobs)
     trial.cells = cell_stats(trial.runs, statistic)
     means = {k: v[0] for k, v in trial.cells.items()}
@@ -474,7 +538,7 @@ def _cell_columns() -> list[str]:
 
 def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]) -> None:
     cols = ["trial", "stage", *[p.key for p in space], *_cell_columns(), "score", "max_log_ratio", "worst_cell",
-            "failed_runs"]
+            "failed_runs", "model"]
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
@@ -486,7 +550,7 @@ def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]
                     cells += [f"{mean:.4f}", f"{std:.4f}"]
             failed = sum(1 for r in t.runs if r["error"])
             w.writerow([t.index, t.stage, *[t.values[p.key] for p in space], *cells, f"{t.score:.6f}",
-                        f"{t.max_log:.6f}", f"{t.worst:.4f}", failed])
+                        f"{t.max_log:.6f}", f"{t.worst:.4f}", failed, t.model_path])
 
 
 def write_runs_csv(path: Path, trials: Sequence[Trial]) -> None:
@@ -539,6 +603,7 @@ def best_record(space: Sequence[Param], trial: Trial, paper: dict[tuple[str, str
         "worst_cell": trial.worst,
         "values": trial.values,
         "set": [f"--set {o}" for o in trial.overrides],
+        "model": trial.model_path,
         "toml": toml_snippet(space, trial),
         "cells_mm": {f"{g}/{p}": {"value": trial.cells[(g, p)][0], "std": trial.cells[(g, p)][1],
                                   "paper": paper[(g, p)]} for g in GAINS for p in PHASES if (g, p) in trial.cells},
@@ -584,6 +649,10 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--param", action="append", default=[], metavar="KEY=LOW:HIGH[:log]|KEY=A|B",
                         help="a free parameter; given once or more, these replace the default space "
                         f"({', '.join(p.key for p in DEFAULT_SPACE)})")
+    parser.add_argument("--identify", action="store_true",
+                        help="identify the controller's SINDYc model on each trial's arm (the shipped model's "
+                        "recipe, ~4 s per distinct arm; models in OUT/models) instead of using the shipped one: "
+                        "needed when the search changes the arm's mechanics")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="run length in s (default 60)")
     parser.add_argument("--workers", type=int, default=MAX_WORKERS, help=f"worker processes, at most {MAX_WORKERS}")
     parser.add_argument("--out", default="runs/calibrate", help="output folder (default runs/calibrate)")
@@ -619,12 +688,24 @@ def calibrate(args: argparse.Namespace) -> int:
         if not p.choices and not p.low <= float(v) <= p.high:
             print(f"softsmith calibrate: warning: the base value {v:g} of {p.key} is outside the box "
                   f"[{p.low:g}, {p.high:g}]; trial 0 uses {p.from_unit(p.to_unit(v)):g}", file=sys.stderr)
+    if args.identify and any(o.split("=", 1)[0].strip() == "model.path" for o in base_overrides):
+        raise ConfigError("--identify identifies each trial's model; it cannot be combined with --set model.path")
+    if args.identify and base_config.model.path:
+        raise ConfigError(f"--identify identifies each trial's model, but the config names one "
+                          f"(model.path = {base_config.model.path!r})")
+    mechanics = [p.key for p in space if p.key.startswith("arm.") and p.key not in _MODEL_INDEPENDENT_ARM_KEYS]
+    if mechanics and not args.identify:
+        print(f"softsmith calibrate: warning: {', '.join(mechanics)} change the arm the controller's model was "
+              "identified on, and every trial keeps the shipped model; --identify identifies it on each trial's "
+              "arm", file=sys.stderr)
     paper = paper_baseline_row()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    models = ModelPerArm(args.config, base_overrides, out / "models") if args.identify else None
     (out / "search.json").write_text(json.dumps({
         "space": [p.describe() for p in space], "seeds": list(seeds), "trials": args.trials, "refine": args.refine,
         "search_seed": args.seed, "statistic": args.statistic, "objective": args.objective,
+        "identify": bool(args.identify),
         "config": list(args.config), "overrides": base_overrides,
         "paper_mm": {f"{g}/{p}": paper[(g, p)] for g in GAINS for p in PHASES},
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -648,7 +729,7 @@ def calibrate(args: argparse.Namespace) -> int:
         # SIGTERM ends the search like Ctrl-C: the pool is shut down on the way out, no orphaned workers
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
-            with Evaluator(args.config, base_overrides, args.workers) as evaluator:
+            with Evaluator(args.config, base_overrides, args.workers, models) as evaluator:
                 search(space, evaluator, base_config=base_config, seeds=seeds, paper=paper, n_random=args.trials,
                        n_refine=args.refine, rng_seed=args.seed, statistic=args.statistic,
                        objective=args.objective, on_trial=on_trial)
@@ -659,5 +740,11 @@ def calibrate(args: argparse.Namespace) -> int:
     print(format_cells(best, paper))
     print("\n".join(f"--set {o}" for o in best.overrides))
     print(toml_snippet(space, best), end="")
+    if best.model_path:
+        from experiments.identification import MODEL_RECIPE_OVERRIDES
+
+        arm_sets = [o for o in (*base_overrides, *best.overrides) if o.startswith("arm.")]
+        print(f"its model: {best.model_path}; the shipped one is regenerated for it by\n  softsmith identify "
+              + " ".join(f"--set {o}" for o in (*arm_sets, *MODEL_RECIPE_OVERRIDES)))
     print(f"results: {out / 'trials.csv'}, {out / 'runs.csv'}, {out / 'best.json'}")
     return 0

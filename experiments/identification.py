@@ -19,6 +19,7 @@ applied commands (:func:`identify_data`, the same fit), and judges the result be
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,14 @@ from services.controller.sindy import SindyModel
 from services.sim.arm import Arm, ArmParams
 
 STATE_NAMES = ("x", "y", "z", "rx", "ry", "rz")
+
+#: The overrides under which the shipped model was identified (docs/calibration.md): on the arm without
+#: backlash (with it the first-order fit is poor - held-out R^2 of x 0.39 - and the closed loop diverges),
+#: damping ratio 0.1 and the servos' full turn. ``softsmith identify`` with these (and the default
+#: excitation) regenerates ``config/sindyc_model.json`` to the bit; ``softsmith calibrate --identify``
+#: applies them to each trial's arm.
+MODEL_RECIPE_OVERRIDES = ("arm.backlash_rad=0", "arm.damping_ratio=0.1", "arm.servo_lower_rad=0",
+                          f"arm.servo_upper_rad={2.0 * math.pi!r}")
 
 
 @dataclass(frozen=True)

@@ -16,11 +16,13 @@ from common.errors import ConfigError
 from experiments.calibrate import (
     GAINS,
     PHASES,
+    ModelPerArm,
     Param,
     Trial,
     best_trial,
     cell_means,
     cell_stats,
+    evaluate,
     max_log_ratio,
     objective_key,
     override_text,
@@ -32,7 +34,9 @@ from experiments.calibrate import (
     search,
     worst_cell,
 )
-from experiments.config import load_experiment_config
+from experiments.config import CONFIG_DIR, load_experiment_config
+from experiments.identification import MODEL_RECIPE_OVERRIDES, IdentificationParams, identify_arm
+from services.controller.sindy import SindyModel
 
 PAPER = paper_baseline_row()
 
@@ -108,6 +112,8 @@ class _FakeEvaluator:
     """Cells as a known function of the one parameter b = backlash: the low-stable cell off by a factor
     exp(b - 0.8), the other five by exp(b - 0.2). The mean objective (|b - 0.8| + 5 |b - 0.2|) / 6 is least at
     b = 0.2, the max objective max(|b - 0.8|, |b - 0.2|) at b = 0.5."""
+
+    models = None  # no --identify
 
     def run(self, jobs):
         rows = []
@@ -266,3 +272,74 @@ def test_refinement_steps_stay_in_the_box_and_are_seeded():
     assert steps.min() >= 0.0 and steps.max() <= 1.0
     assert set(steps[:, 1]) <= {0.25, 0.75}  # a choice moves to a bin centre
     assert 0.25 < np.mean(steps[:, 1] == 0.75) < 0.75  # switched with probability ~ step
+
+
+def test_model_per_arm_identifies_each_distinct_arm_once(tmp_path: Path):
+    """Trials whose arms agree once the recipe is applied (backlash, damping and the servo range are the
+    recipe's) share one model; another stiffness is another arm. Each model is the recipe arm's own."""
+    short = IdentificationParams(duration_s=20.0)
+    models = ModelPerArm((), (), tmp_path, params=short)
+    a = models.model_path(("arm.backlash_rad=0.5", "controller.stsmc.k1=[2]"))
+    b = models.model_path(("arm.backlash_rad=0.1", "arm.damping_ratio=0.05"))
+    assert a == b and models.identified == 1
+    c = models.model_path(("arm.bending_stiffness_nm_per_rad=0.4",))
+    assert c != a and models.identified == 2
+    recipe_arm = load_experiment_config((), ("arm.bending_stiffness_nm_per_rad=0.4", *MODEL_RECIPE_OVERRIDES)).arm
+    assert recipe_arm.backlash_rad == 0 and recipe_arm.damping_ratio == 0.1
+    np.testing.assert_array_equal(SindyModel.load(c).coefficients, identify_arm(recipe_arm, short).model.coefficients)
+    assert not np.array_equal(SindyModel.load(a).coefficients, SindyModel.load(c).coefficients)
+
+
+class _RecordingEvaluator:
+    def __init__(self, models):
+        self.models, self.jobs = models, []
+
+    def run(self, jobs):
+        self.jobs += jobs
+        return [{"trial": j.trial, "gain": j.gain, "seed": j.seed, "transient": 10.0, "stable": 10.0,
+                 "wall_s": 0.0, "error": ""} for j in jobs]
+
+
+def test_evaluate_runs_each_trial_on_its_arms_model_and_a_refused_arm_is_a_failed_trial():
+    class Models:
+        def model_path(self, overrides):
+            if "arm.pretension_n=99" in overrides:
+                raise ConfigError("refused")
+            return Path("/m/model_0000.json")
+
+    ev = _RecordingEvaluator(Models())
+    trial = evaluate(Trial(0, "base", np.zeros(1), {}, ("arm.pretension_n=1",)), ev, (0, 1), PAPER)
+    assert len(ev.jobs) == 6 and all(j.overrides == ("arm.pretension_n=1", "model.path=/m/model_0000.json")
+                                     for j in ev.jobs)
+    assert trial.model_path == "/m/model_0000.json" and math.isfinite(trial.score)
+    ev.jobs.clear()
+    bad = evaluate(Trial(1, "random", np.zeros(1), {}, ("arm.pretension_n=99",)), ev, (0, 1), PAPER)
+    assert ev.jobs == [] and bad.score == math.inf and len(bad.runs) == 6
+    assert all(r["error"] == "identification: ConfigError: refused" for r in bad.runs)
+
+
+def test_calibrate_identify_re_identifies_the_shipped_model_on_the_shipped_arm(tmp_path: Path, capsys):
+    """--identify: the base trial's arm is the shipped arm, so its model is the shipped model to the bit."""
+    out = tmp_path / "cal"
+    rc = main(["calibrate", "--identify", "--trials", "0", "--refine", "0", "--seeds", "0", "--duration", "4",
+               "--workers", "1", "--set", "trajectory.spiral_s=1.5", "--set", "protocol.transient_end_s=2",
+               "--param", "arm.pretension_n=1:3", "--out", str(out)])
+    assert rc == 0
+    best = json.loads((out / "best.json").read_text())
+    shipped = SindyModel.load(CONFIG_DIR / "sindyc_model.json").coefficients
+    np.testing.assert_allclose(SindyModel.load(best["model"]).coefficients, shipped, rtol=0,
+                               atol=1e-9 * np.abs(shipped).max())
+    assert json.loads((out / "search.json").read_text())["identify"] is True
+    printed = capsys.readouterr().out
+    assert "softsmith identify --set arm.pretension_n=2 --set arm.backlash_rad=0" in printed
+
+
+def test_mechanics_without_identify_warn_and_identify_refuses_a_given_model(tmp_path: Path, capsys):
+    assert main(["calibrate", "--identify", "--set", "model.path=x.json", "--out", str(tmp_path)]) == 2
+    assert "cannot be combined with --set model.path" in capsys.readouterr().err
+    rc = main(["calibrate", "--trials", "0", "--refine", "0", "--seeds", "0", "--duration", "2", "--workers", "1",
+               "--set", "trajectory.spiral_s=1", "--set", "protocol.transient_end_s=1",
+               "--param", "arm.pretension_n=1:3", "--param", "arm.backlash_rad=0:0.5", "--out", str(tmp_path)])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "warning: arm.pretension_n change the arm the controller's model was identified on" in err

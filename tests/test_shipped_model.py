@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from experiments.config import CONFIG_DIR
+from experiments.identification import MODEL_RECIPE_OVERRIDES
 
-REGENERATE = ["identify", "--set", "arm.backlash_rad=0", "--set", "arm.damping_ratio=0.1",
-              "--set", "arm.servo_lower_rad=0", "--set", "arm.servo_upper_rad=6.283185307179586"]
+REGENERATE = ["identify", *(a for o in MODEL_RECIPE_OVERRIDES for a in ("--set", o))]
 
 
 @pytest.mark.slow
