@@ -196,7 +196,20 @@ def test_goals_arrive_in_the_servos_and_applied_carries_the_command_tick(vbus):
     states = decode_all(rig.states, msg.ServoState)
     assert states and states[-1].torque_on and states[-1].fault == ""
     assert states[-1].tick == 14
-    assert rig.service.counters["clamped"] == 0
+    assert rig.service.counters["clamped"] == 0 and rig.service.counters["clamped_position"] == 0
+
+
+def test_a_command_faster_than_the_rate_limit_is_a_rate_clamp_not_a_position_clamp(vbus):
+    rig = ServoRig(vbus)
+    rig.at(0.0)
+    rig.command(1, np.full(6, np.pi))
+    rig.at(0.02)
+    rate_rad_s = rig.config.safety.max_rate_rad_s
+    rig.command(2, np.full(6, np.pi + 0.5))  # inside the limits, but 0.5 rad in 20 ms is 25 rad/s
+    rig.at(0.04)
+    assert 0.5 > rate_rad_s * 0.02
+    assert np.allclose(rig.sent_goal_rad(2), np.pi + rate_rad_s * 0.02, atol=HALF_TICK_RAD + 1e-12)
+    assert rig.service.counters["clamped"] == 1 and rig.service.counters["clamped_position"] == 0
 
 
 def test_nan_huge_and_misshapen_commands_never_reach_the_bus(vbus):
@@ -232,6 +245,7 @@ def test_nan_huge_and_misshapen_commands_never_reach_the_bus(vbus):
         sent = now
     assert np.max(np.abs(vbus.goal_rad() - HI_RAD)) <= HALF_TICK_RAD
     assert vbus.counters["refused_writes"] == 0 and rig.service.counters["clamped"] >= 1
+    assert rig.service.counters["clamped_position"] == rig.service.counters["clamped"]  # every one out of range
 
 
 def test_watchdog_holds_then_approaches_the_safe_pose(vbus):
@@ -503,9 +517,15 @@ def _check_pty_run(summary: dict) -> None:
     assert {"router", "sim", "tracker", "servos", "controller", "recorder"} <= set(services)
     assert all(s["exit_code"] is not None for s in services.values())
     tracker, servos = services["tracker"]["status"], services["servos"]["status"]
-    assert tracker["counters"]["published"] == rt["ticks"] and tracker["counters"]["losses"] == 0
+    # the tracker runs free of the run's clock: it may poll frame n (the pose after the last command) and
+    # publish it before the launcher's stop reaches it; the trace ends at tick n - 1 (the run's length)
+    assert tracker["counters"]["published"] in (rt["ticks"], rt["ticks"] + 1)
+    assert tracker["counters"]["losses"] == 0
     assert servos["counters"]["applied"] >= rt["ticks"] - 5 and servos["counters"]["losses"] == 0
-    assert servos["counters"]["clamped"] == 0  # the safety clamp never had to bite
+    # the controller's commands stay inside the position limits; the rate limit may bite when a late
+    # command and the next one arrive close together (a timing event, bounded like the late commands)
+    assert servos["counters"]["clamped_position"] == 0
+    assert servos["counters"]["clamped"] <= 0.02 * n
     paths = json.loads((run_dir / "devices.json").read_text())
     assert set(paths) == {"aurora", "dynamixel"}
 

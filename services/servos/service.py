@@ -159,7 +159,7 @@ class ServosService:
         self.safety_status = self.safety.status
         self.counters: dict[str, int] = {
             "commands": 0, "applied": 0, "superseded": 0, "dropped_while_down": 0, "watchdog_writes": 0,
-            "clamped": 0, "failed_transfers": 0, "opens": 0, "losses": 0, "states": 0,
+            "clamped": 0, "clamped_position": 0, "failed_transfers": 0, "opens": 0, "losses": 0, "states": 0,
         }
         self._next_open_s = -math.inf
         self._next_tick_s = -math.inf
@@ -204,7 +204,13 @@ class ServosService:
         self.last_command_tick = command.tick
         self.last_command_s = now_s
         if status == STATUS_CLAMPED:
+            # "clamped" counts both limits; "clamped_position" only commands outside the position limits.
+            # A rate clamp alone can come from timing: two commands that arrive close together in wall time
+            # (after a late one) are allowed max_rate * (their gap) between them.
             self.counters["clamped"] += 1
+            goal_rad = np.asarray(command.goal_rad)
+            if np.any(goal_rad < self.safety.lower_rad) or np.any(goal_rad > self.safety.upper_rad):
+                self.counters["clamped_position"] += 1
         sent = self._write(goal, now_s)
         if sent is not None:
             self._applied_pub.put(msg.encode(msg.ServoApplied(command.tick, time.time_ns(), sent)))
