@@ -60,7 +60,7 @@ import math
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
@@ -200,12 +200,20 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     return BusConfig.from_env(base)
 
 
-def install_stop_signals(stop: threading.Event) -> None:
+@contextlib.contextmanager
+def stop_signals(stop: threading.Event) -> Iterator[threading.Event]:
+    """SIGINT and SIGTERM set ``stop`` inside the block; the previous handlers are back after it, so a
+    service run inside another program (a test, a notebook) leaves that program's Ctrl-C as it was."""
+
     def _handler(signum, _frame):  # only sets the event: no I/O, no locks in a signal handler
         stop.set()
 
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
+    previous = {signum: signal.signal(signum, _handler) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def serve(
@@ -292,7 +300,6 @@ def _config_query(service: Service, payload: bytes | None) -> bytes:
 def serve_args(args: argparse.Namespace, make: Callable[[Bus], Service]) -> int:
     """The body of every ``softsmith <service>`` command: SIGINT/SIGTERM stop the loop, the bus comes from
     the arguments and the environment, :func:`serve` runs the service. Returns the exit status (0)."""
-    stop = threading.Event()
-    install_stop_signals(stop)
-    serve(make, bus_config=bus_config_from_args(args), robot=args.robot, stop=stop)
+    with stop_signals(threading.Event()) as stop:
+        serve(make, bus_config=bus_config_from_args(args), robot=args.robot, stop=stop)
     return 0

@@ -8,12 +8,14 @@ on the receive thread coming out of serve() on the caller's thread.
 from __future__ import annotations
 
 import math
+import os
+import signal
 import threading
 import time
 from typing import Any
 
 from common.bus import BusConfig, MemoryBus, ZenohBus
-from common.service import MAX_ARRIVAL_PASSES, ArrivalPasses, serve
+from common.service import MAX_ARRIVAL_PASSES, ArrivalPasses, serve, stop_signals
 from common.topics import Topics
 
 DEADLINE_S = 10.0
@@ -208,3 +210,13 @@ def test_the_memory_bus_keeps_the_handler_but_runs_passes_on_the_main_loop() -> 
     assert not thread.is_alive()
     assert got == [b"m"]
     assert made["echo"].threads == [thread.ident]  # the publisher's thread did not run the pass
+
+
+def test_stop_signals_set_the_event_and_give_the_handlers_back() -> None:
+    """A service run in process (tests, notebooks) must not leave pytest deaf to Ctrl-C afterwards."""
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    with stop_signals(threading.Event()) as stop:
+        assert signal.getsignal(signal.SIGTERM) is not before[signal.SIGTERM]
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.wait(5.0)
+    assert {s: signal.getsignal(s) for s in before} == before

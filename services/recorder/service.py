@@ -33,7 +33,7 @@ from typing import Any
 
 from common.bus import Bus
 from common.errors import RecordingError
-from common.service import add_service_arguments, bus_config_from_args, install_stop_signals, serve_args
+from common.service import add_service_arguments, bus_config_from_args, serve_args, stop_signals
 from common.topics import Topics
 from services.recorder.mcap_io import McapRecorder, read_mcap
 
@@ -126,9 +126,7 @@ def replay(args: argparse.Namespace) -> int:
 
     if not Path(args.file).exists():
         raise RecordingError(f"recording not found: {args.file}")
-    stop = threading.Event()
-    install_stop_signals(stop)
-    with open_bus(bus_config_from_args(args)) as bus:
+    with stop_signals(threading.Event()) as stop, open_bus(bus_config_from_args(args)) as bus:
         n = replay_into(bus, args.file, speed=args.speed, stop=stop)
     print(f"replayed {n} messages from {args.file}")
     return 0
