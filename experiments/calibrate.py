@@ -336,6 +336,21 @@ class Trial:
     max_log: float = math.inf
 
 
+def identify_overrides(overrides: Iterable[str]) -> list[str]:
+    """The ``--set`` lines of ``softsmith identify`` for the arm of ``overrides``: their ``arm.*`` settings
+    (the last one of each key) that the model's recipe does not set, then the recipe."""
+    from experiments.identification import MODEL_RECIPE_OVERRIDES
+
+    recipe_keys = {o.split("=", 1)[0] for o in MODEL_RECIPE_OVERRIDES}
+    arm: dict[str, str] = {}
+    for o in overrides:
+        key = o.split("=", 1)[0].strip()
+        if key.startswith("arm.") and key not in recipe_keys:
+            arm.pop(key, None)
+            arm[key] = o
+    return [*arm.values(), *MODEL_RECIPE_OVERRIDES]
+
+
 class ModelPerArm:
     """``--identify``: the controller's SINDYc model of each trial's own arm, as the lab would identify it.
 
@@ -741,10 +756,7 @@ def calibrate(args: argparse.Namespace) -> int:
     print("\n".join(f"--set {o}" for o in best.overrides))
     print(toml_snippet(space, best), end="")
     if best.model_path:
-        from experiments.identification import MODEL_RECIPE_OVERRIDES
-
-        arm_sets = [o for o in (*base_overrides, *best.overrides) if o.startswith("arm.")]
         print(f"its model: {best.model_path}; the shipped one is regenerated for it by\n  softsmith identify "
-              + " ".join(f"--set {o}" for o in (*arm_sets, *MODEL_RECIPE_OVERRIDES)))
+              + " ".join(f"--set {o}" for o in identify_overrides((*base_overrides, *best.overrides))))
     print(f"results: {out / 'trials.csv'}, {out / 'runs.csv'}, {out / 'best.json'}")
     return 0

@@ -23,6 +23,7 @@ from experiments.calibrate import (
     cell_means,
     cell_stats,
     evaluate,
+    identify_overrides,
     max_log_ratio,
     objective_key,
     override_text,
@@ -331,7 +332,15 @@ def test_calibrate_identify_re_identifies_the_shipped_model_on_the_shipped_arm(t
                                atol=1e-9 * np.abs(shipped).max())
     assert json.loads((out / "search.json").read_text())["identify"] is True
     printed = capsys.readouterr().out
-    assert "softsmith identify --set arm.pretension_n=2 --set arm.backlash_rad=0" in printed
+    assert "softsmith identify --set arm.pretension_n=2 --set arm.backlash_rad=0 --set" in printed
+
+
+def test_identify_overrides_keep_the_last_arm_setting_and_end_with_the_recipe():
+    got = identify_overrides(["arm.pretension_n=1", "controller.stsmc.k1=[2]", "arm.backlash_rad=0.5",
+                              "arm.pretension_n=3", "arm.cable_stiffness_n_per_m=1500"])
+    assert got == ["arm.pretension_n=3", "arm.cable_stiffness_n_per_m=1500", *MODEL_RECIPE_OVERRIDES]
+    arm = load_experiment_config((), got).arm
+    assert (arm.pretension_n, arm.backlash_rad, arm.damping_ratio) == (3, 0, 0.1)
 
 
 def test_mechanics_without_identify_warn_and_identify_refuses_a_given_model(tmp_path: Path, capsys):
