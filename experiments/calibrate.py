@@ -20,6 +20,8 @@ trades one cell far out for five close ones. ``max`` is the minimax objective
 with ties broken by the score (the trials compared as the pair (max_log, score)). ``max_log <= ln 1.25 =
 0.223`` puts every cell within a factor 1.25 of the paper's either way, i.e. within [-20 %, +25 %] - a
 little stricter on the low side than the "within 25 %" figure ``worst_cell`` = max |sim / paper - 1|.
+``worst`` minimises that figure itself, the calibration target as the issue states it (every cell within
+25 % of the paper's), again with ties broken by the score.
 
 Search (all randomness from ``--seed``): trial 0 is the base config itself (clipped into the box, with a
 warning when a value lies outside it - widen the box to re-measure such a setting), then ``--trials`` points
@@ -139,7 +141,7 @@ def max_log_ratio(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str
     return math.inf if terms is None else float(max(terms))
 
 
-OBJECTIVES = ("mean", "max")
+OBJECTIVES = ("mean", "max", "worst")
 
 
 def worst_cell(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, str], float]) -> float:
@@ -533,9 +535,12 @@ def check_objective(objective: str) -> None:
 
 
 def objective_key(trial: Trial, objective: str) -> tuple[float, ...]:
-    """What the search minimises: (score,) for ``mean``, (max_log, score) for ``max`` (ties by the mean)."""
+    """What the search minimises: (score,) for ``mean``, (max_log, score) for ``max``, (worst, score) for
+    ``worst`` (ties by the mean)."""
     check_objective(objective)
-    return (trial.score,) if objective == "mean" else (trial.max_log, trial.score)
+    if objective == "mean":
+        return (trial.score,)
+    return (trial.max_log, trial.score) if objective == "max" else (trial.worst, trial.score)
 
 
 def best_trial(trials: Sequence[Trial], objective: str = "mean") -> Trial:
@@ -658,9 +663,9 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a cell's value over the seeds: mean (as the paper reports) or median (robust to one "
                         "seed in a different regime; the paper's spread is small enough that the two agree)")
     parser.add_argument("--objective", default="mean", choices=OBJECTIVES,
-                        help="what the search minimises: mean (the mean |ln(sim/paper)| over the six cells) or max "
-                        "(the largest |ln(sim/paper)|, ties broken by the mean; <= 0.223 = every cell within a "
-                        "factor 1.25)")
+                        help="what the search minimises: mean (the mean |ln(sim/paper)| over the six cells), max "
+                        "(the largest |ln(sim/paper)|; <= 0.223 = every cell within a factor 1.25) or worst (the "
+                        "largest |sim/paper - 1|; <= 0.25 = every cell within 25 %%); ties broken by the mean")
     parser.add_argument("--param", action="append", default=[], metavar="KEY=LOW:HIGH[:log]|KEY=A|B",
                         help="a free parameter; given once or more, these replace the default space "
                         f"({', '.join(p.key for p in DEFAULT_SPACE)})")
@@ -733,6 +738,8 @@ def calibrate(args: argparse.Namespace) -> int:
             best = best_trial(trials, args.objective)
             if args.objective == "max":
                 bar.set_postfix(max_log=f"{t.max_log:.3f}", best=f"{best.max_log:.3f}/{best.score:.3f}")
+            elif args.objective == "worst":
+                bar.set_postfix(worst=f"{t.worst:.3f}", best=f"{best.worst:.3f}/{best.score:.3f}")
             else:
                 bar.set_postfix(score=f"{t.score:.3f}", best=f"{best.score:.3f}")
             bar.update(1)

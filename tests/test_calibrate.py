@@ -105,8 +105,20 @@ def test_mean_and_max_objectives_pick_different_trials():
     assert best_trial(trials).index == 0 and best_trial(trials, "mean").index == 0
     assert best_trial(trials, "max").index == 2
     assert best_trial([all_close, fewer_off], "max").index == 2
-    with pytest.raises(ConfigError, match="valid: mean, max"):
+    with pytest.raises(ConfigError, match="valid: mean, max, worst"):
         best_trial(trials, "median")
+
+
+def test_the_worst_objective_is_the_25_percent_target_and_differs_from_max_on_the_low_side():
+    # 0.78 x the paper in one cell: -22 % (inside 25 %), but ln 0.78 = -0.2485 (outside a factor 1.25)
+    low_side = _trial(0, {("high", "stable"): 0.78})
+    # 1.24 x in one cell: +24 % and ln 1.24 = 0.2151: the max objective prefers this one
+    high_side = _trial(1, {("high", "stable"): 1.24})
+    assert low_side.worst == pytest.approx(0.22) and low_side.max_log == pytest.approx(0.2484614, abs=1e-7)
+    assert high_side.worst == pytest.approx(0.24) and high_side.max_log == pytest.approx(0.2151114, abs=1e-7)
+    assert objective_key(low_side, "worst") == (low_side.worst, low_side.score)
+    assert best_trial([low_side, high_side], "worst").index == 0
+    assert best_trial([low_side, high_side], "max").index == 1
 
 
 class _FakeEvaluator:
