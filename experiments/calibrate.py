@@ -260,11 +260,17 @@ def _is_tuple(tp: Any) -> bool:
 
 
 def override_text(param: Param, value: float | str) -> str:
-    """The ``--set`` text for one value (a tuple field gets a one-element array, a choice a TOML string)."""
+    """The ``--set`` text for one value (a tuple field gets a one-element array, a choice a TOML string - or
+    the bare number when the field is an int, e.g. ``backtracking_steps=0|3``)."""
     from experiments.config import ExperimentConfig
 
     tp = _field_type(ExperimentConfig, param.key)
     if param.choices:
+        if tp is int:
+            try:
+                return f"{param.key}={int(value)}"
+            except ValueError as exc:
+                raise ConfigError(f"calibration parameter {param.key} is an integer; choice {value!r} is not") from exc
         return f"{param.key}={json.dumps(str(value))}"
     number = f"{float(value):.6g}"
     return f"{param.key}=[{number}]" if _is_tuple(tp) else f"{param.key}={number}"
@@ -277,7 +283,7 @@ def current_value(config: Any, param: Param) -> float | str:
         obj = getattr(obj, part)
     if isinstance(obj, tuple):
         obj = obj[0]
-    return obj if param.choices else float(obj)
+    return str(obj) if param.choices else float(obj)
 
 
 # ---------------------------------------------------------------------------------------------------------

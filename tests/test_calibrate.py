@@ -22,6 +22,7 @@ from experiments.calibrate import (
     best_trial,
     cell_means,
     cell_stats,
+    current_value,
     evaluate,
     identify_overrides,
     max_log_ratio,
@@ -221,6 +222,16 @@ def test_overrides_are_valid_set_lines():
     assert cfg.controller.stsmc.discretisation == "implicit"
     with pytest.raises(ConfigError, match="valid: .*backlash_rad"):
         override_text(Param("arm.backlsh_rad", 0.0, 1.0), 0.3)
+
+
+def test_integer_choices_are_bare_numbers_and_the_base_value_is_one_of_them():
+    steps = parse_param("controller.estimator.backtracking_steps=0|3")
+    assert override_text(steps, "3") == "controller.estimator.backtracking_steps=3"
+    assert load_experiment_config((), [override_text(steps, "3")]).controller.estimator.backtracking_steps == 3
+    assert current_value(load_experiment_config(), steps) == "0"  # default.toml: off
+    assert steps.from_unit(steps.to_unit(current_value(load_experiment_config(), steps))) == "0"
+    with pytest.raises(ConfigError, match="is an integer; choice 'many' is not"):
+        override_text(Param("controller.estimator.backtracking_steps", choices=("0", "many")), "many")
 
 
 def test_tiny_search_end_to_end(tmp_path: Path, capsys):
