@@ -210,14 +210,17 @@ class Param:
 
 
 # The space of docs/calibration.md: the arm's free parameters (fixed ones are geometry, masses, stiffnesses
-# chosen for the 1.5-3 Hz first mode, servo data, delay, noise) and the baseline controller's gains.
+# chosen for the 1.5-3 Hz first mode, servo data, delay, noise) and the baseline controller's gains - the
+# widened box of the third and fourth sessions' searches, which holds every shipped value (tested), so a plain
+# `softsmith calibrate --trials 0 --refine 0` re-measures config/default.toml as it is.
 DEFAULT_SPACE: tuple[Param, ...] = (
-    Param("arm.backlash_rad", 0.0, 0.7),
-    Param("arm.damping_ratio", 0.04, 0.2, log=True),
-    Param("controller.stsmc.k1", 0.2, 6.0, log=True),
+    Param("arm.backlash_rad", 0.0, 1.0),
+    Param("arm.damping_ratio", 0.015, 0.2, log=True),
+    Param("controller.stsmc.k1", 0.2, 15.0, log=True),
     Param("controller.stsmc.k2", 0.01, 3.0, log=True),
-    Param("controller.stsmc.integral_limit", 0.01, 1.0, log=True),
+    Param("controller.stsmc.integral_limit", 0.003, 5.0, log=True),
     Param("controller.estimator.gamma", 0.5, 25.0, log=True),
+    Param("controller.estimator.centring_gain_per_s", 0.03, 5.0, log=True),
 )
 
 

@@ -14,6 +14,7 @@ import pytest
 from common.cli import main
 from common.errors import ConfigError
 from experiments.calibrate import (
+    DEFAULT_SPACE,
     GAINS,
     PHASES,
     ModelPerArm,
@@ -224,6 +225,13 @@ def test_overrides_are_valid_set_lines():
         override_text(Param("arm.backlsh_rad", 0.0, 1.0), 0.3)
 
 
+def test_the_default_space_holds_every_shipped_value():
+    """So trial 0 of a plain re-measure (--trials 0 --refine 0) is config/default.toml itself, unclipped."""
+    shipped = load_experiment_config()
+    for p in DEFAULT_SPACE:
+        assert p.low <= current_value(shipped, p) <= p.high, p.key
+
+
 def test_integer_choices_are_bare_numbers_and_the_base_value_is_one_of_them():
     steps = parse_param("controller.estimator.backtracking_steps=0|3")
     assert override_text(steps, "3") == "controller.estimator.backtracking_steps=3"
@@ -238,7 +246,7 @@ def test_tiny_search_end_to_end(tmp_path: Path, capsys):
     """Base + 1 random + 1 refinement trial on 4 s runs; the files agree with each other and with the paper."""
     out = tmp_path / "cal"
     rc = main(["calibrate", "--trials", "1", "--refine", "1", "--seeds", "0", "--duration", "4", "--workers", "1",
-               "--set", "trajectory.spiral_s=1.5", "--set", "protocol.transient_end_s=2",
+               "--set", "trajectory.spiral_s=2.5", "--set", "protocol.transient_end_s=3",
                "--param", "controller.stsmc.k1=1:2:log", "--param", "arm.backlash_rad=0:0.3",
                "--out", str(out)])
     assert rc == 0
@@ -346,7 +354,7 @@ def test_calibrate_identify_re_identifies_the_shipped_model_on_the_shipped_arm(t
     """--identify: the base trial's arm is the shipped arm, so its model is the shipped model to the bit."""
     out = tmp_path / "cal"
     rc = main(["calibrate", "--identify", "--trials", "0", "--refine", "0", "--seeds", "0", "--duration", "4",
-               "--workers", "1", "--set", "trajectory.spiral_s=1.5", "--set", "protocol.transient_end_s=2",
+               "--workers", "1", "--set", "trajectory.spiral_s=2.5", "--set", "protocol.transient_end_s=3",
                "--param", "arm.pretension_n=1:3", "--out", str(out)])
     assert rc == 0
     best = json.loads((out / "best.json").read_text())
@@ -370,7 +378,7 @@ def test_mechanics_without_identify_warn_and_identify_refuses_a_given_model(tmp_
     assert main(["calibrate", "--identify", "--set", "model.path=x.json", "--out", str(tmp_path)]) == 2
     assert "cannot be combined with --set model.path" in capsys.readouterr().err
     rc = main(["calibrate", "--trials", "0", "--refine", "0", "--seeds", "0", "--duration", "2", "--workers", "1",
-               "--set", "trajectory.spiral_s=1", "--set", "protocol.transient_end_s=1",
+               "--set", "trajectory.spiral_s=2.5", "--set", "protocol.transient_end_s=1",
                "--param", "arm.pretension_n=1:3", "--param", "arm.backlash_rad=0:0.5", "--out", str(tmp_path)])
     assert rc == 0
     err = capsys.readouterr().err

@@ -9,6 +9,7 @@ import pytest
 
 from common.config import build
 from common.errors import ConfigError, InputError
+from experiments.config import load_experiment_config
 from services.controller.trajectories import TRAJECTORY_NAMES, TrajectoryParams, make_trajectory
 
 CENTER = np.array([0.01, -0.02, -0.30, 0.1, -0.2, 0.05])
@@ -117,10 +118,15 @@ def test_constant_speed_spiral_needs_a_rate_and_a_long_enough_build_up():
         TrajectoryParams(spiral_law="constant_speed", omega_rad_s=0.0)
     with pytest.raises(ConfigError, match="spiral_law 'fast' unknown; valid: constant_rate, constant_speed"):
         TrajectoryParams(spiral_law="fast")
+    with pytest.raises(ConfigError, match=r"constant-speed spiral needs \|omega_rad_s\| spiral_s > 1 .* got 0.2;"):
+        TrajectoryParams(spiral_law="constant_speed", omega_rad_s=0.01, spiral_s=20.0)
+    # a bad --set fails at load, before any run
     with pytest.raises(ConfigError, match="constant-speed spiral needs"):
-        make_trajectory(TrajectoryParams(spiral_law="constant_speed", omega_rad_s=0.01, spiral_s=20.0), CENTER)
-    # the default law is the paper's literal one (constant angular rate)
+        load_experiment_config((), ["trajectory.spiral_s=1.5"])
+    assert TrajectoryParams(spiral_law="constant_speed", radius_m=0.0, spiral_s=1.0).radius_m == 0.0  # no spiral
+    # the dataclass keeps the paper's literal law; config/default.toml ships the constant-speed reading
     assert TrajectoryParams().spiral_law == "constant_rate"
+    assert load_experiment_config().trajectory.spiral_law == "constant_speed"
 
 
 def test_height_offset_and_before_start(waypoint_csv):

@@ -91,6 +91,13 @@ class TrajectoryParams:
             raise ConfigError(f"trajectory.spiral_law {self.spiral_law!r} unknown; valid: {', '.join(SPIRAL_LAWS)}")
         if self.name == "spiral_circle" and self.spiral_law == "constant_speed" and self.omega_rad_s == 0:
             raise ConfigError("trajectory.spiral_law = 'constant_speed' needs omega_rad_s != 0 (the speed is R |w|)")
+        if (self.name == "spiral_circle" and self.spiral_law == "constant_speed" and self.radius_m > 0
+                and abs(self.omega_rad_s) * self.spiral_s <= 1.0):
+            # the build-up's arc v T = R |w| T must exceed the radius it spirals out to (checked at load, so a
+            # bad --set fails before any run)
+            raise ConfigError(f"trajectory: a constant-speed spiral needs |omega_rad_s| spiral_s > 1 (its arc "
+                              f"R |w| T longer than the radius R), got {abs(self.omega_rad_s) * self.spiral_s:g}; "
+                              "lengthen spiral_s or use spiral_law = 'constant_rate'")
         if self.name == "waypoints" and not self.csv_path:
             raise ConfigError("trajectory.csv_path is required for name = 'waypoints'")
 
@@ -139,10 +146,7 @@ class SpiralCircle(Trajectory):
             self._speed_m_s = R * abs(params.omega_rad_s)
             # phi_T from s(phi_T) = v T with b = R / phi_T: (R / (2 phi)) (phi sqrt(1 + phi^2) + asinh phi)
             # grows with phi (from R at phi -> 0); a build-up shorter than the radius has no such spiral
-            arc_m = self._speed_m_s * T
-            if arc_m <= R:
-                raise ConfigError(f"trajectory: a constant-speed spiral needs R |w| spiral_s > R "
-                                  f"(got {arc_m:g} m against radius {R:g} m)")
+            arc_m = self._speed_m_s * T  # > R: TrajectoryParams checks |w| T > 1
             # bracket: the left side tends to R < v T, and it is >= R phi / 2, so phi = 2 v T / R + 2 is past it
             self._phi_end = brentq(lambda ph: archimedes_arc_m(R / ph, ph) - arc_m, 1e-9, 2.0 * arc_m / R + 2.0,
                                    xtol=1e-14, rtol=1e-13)
