@@ -31,6 +31,11 @@ perturbs the best point's unit-box coordinates by a Gaussian of width ``step`` (
 probability ``step``) and halves ``step`` after ``patience`` rounds without improvement. Runs go to a
 process pool of at most 2 workers (the machine is shared; run the search under ``nice -n 19``).
 
+With ``--identify`` each trial runs the controller on a SINDYc model identified on that trial's own arm
+(:class:`ModelPerArm`: the shipped model's recipe, ~4 s per distinct arm, files in ``OUT/models``) instead of
+the shipped model; it is what a search over the arm's mechanics (stiffnesses, pretension, masses) needs, and
+without it such a search warns.
+
 With ``--statistic median`` a cell's value is the median over the seeds instead of the mean (the paper's
 runs spread by 0.5-1.6 mm, so for it the two agree; in the simulator one seed in a different regime - e.g.
 an arm that latches off the circle - can otherwise buy a good mean).
@@ -211,8 +216,8 @@ class Param:
 
 # The space of docs/calibration.md: the arm's free parameters (fixed ones are geometry, masses, stiffnesses
 # chosen for the 1.5-3 Hz first mode, servo data, delay, noise) and the baseline controller's gains - the
-# widened box of the third and fourth sessions' searches, which holds every shipped value (tested), so a plain
-# `softsmith calibrate --trials 0 --refine 0` re-measures config/default.toml as it is.
+# third session's widened box (the fourth's searches used narrower boxes inside it). It holds every shipped
+# value (tested), so a plain `softsmith calibrate --trials 0 --refine 0` re-measures config/default.toml as is.
 DEFAULT_SPACE: tuple[Param, ...] = (
     Param("arm.backlash_rad", 0.0, 1.0),
     Param("arm.damping_ratio", 0.015, 0.2, log=True),
