@@ -146,7 +146,9 @@ def max_log_ratio(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str
     return math.inf if terms is None else float(max(terms))
 
 
-OBJECTIVES = ("mean", "max", "worst")
+#: objective -> the Trial figure it minimises (``max`` and ``worst`` break ties by the mean score)
+OBJECTIVE_FIGURES = {"mean": "score", "max": "max_log", "worst": "worst"}
+OBJECTIVES = tuple(OBJECTIVE_FIGURES)
 
 
 def worst_cell(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, str], float]) -> float:
@@ -162,11 +164,6 @@ def worst_cell(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str, s
 
 # ---------------------------------------------------------------------------------------------------------
 # the parameter space
-
-#: arm settings the identified model does not depend on: the model's recipe overrides them
-#: (:data:`experiments.identification.MODEL_RECIPE_OVERRIDES`), or they act only after identification
-_MODEL_INDEPENDENT_ARM_KEYS = frozenset({"arm.backlash_rad", "arm.damping_ratio", "arm.servo_lower_rad",
-                                         "arm.servo_upper_rad"})
 
 
 @dataclass(frozen=True)
@@ -325,16 +322,21 @@ def run_job(job: RunJob) -> dict[str, Any]:
     from experiments.closed_loop import run_experiment
     from experiments.config import load_experiment_config
 
-    row: dict[str, Any] = {"trial": job.trial, "gain": job.gain, "seed": job.seed}
     try:
         config = load_experiment_config(_WORKER["paths"], (*_WORKER["base"], *job.overrides))
         model = _WORKER["model"] if config.model.resolved() == _WORKER["model_path"] else None
         result = run_experiment(config, method="baseline", gain=job.gain, seed=job.seed, model=model)
-        tracking = result.metrics.tracking_rms_mm
-        row.update(transient=tracking["transient"], stable=tracking["stable"], wall_s=result.wall_s, error="")
     except Exception as exc:  # a setting that makes the loop diverge is a bad trial, not a crash of the search
-        row.update(transient=None, stable=None, wall_s=math.nan, error=f"{type(exc).__name__}: {exc}")
-    return row
+        return failed_run(job.trial, job.gain, job.seed, f"{type(exc).__name__}: {exc}")
+    tracking = result.metrics.tracking_rms_mm
+    return {"trial": job.trial, "gain": job.gain, "seed": job.seed, "transient": tracking["transient"],
+            "stable": tracking["stable"], "wall_s": result.wall_s, "error": ""}
+
+
+def failed_run(trial: int, gain: str, seed: int, error: str) -> dict[str, Any]:
+    """The runs.csv row of a run that did not finish (its cells fail, so the trial scores infinity)."""
+    return {"trial": trial, "gain": gain, "seed": seed, "transient": None, "stable": None, "wall_s": math.nan,
+            "error": error}
 
 
 @dataclass
@@ -355,13 +357,12 @@ class Trial:
 def identify_overrides(overrides: Iterable[str]) -> list[str]:
     """The ``--set`` lines of ``softsmith identify`` for the arm of ``overrides``: their ``arm.*`` settings
     (the last one of each key) that the model's recipe does not set, then the recipe."""
-    from experiments.identification import MODEL_RECIPE_OVERRIDES
+    from experiments.identification import MODEL_RECIPE_KEYS, MODEL_RECIPE_OVERRIDES
 
-    recipe_keys = {o.split("=", 1)[0] for o in MODEL_RECIPE_OVERRIDES}
     arm: dict[str, str] = {}
     for o in overrides:
         key = o.split("=", 1)[0].strip()
-        if key.startswith("arm.") and key not in recipe_keys:
+        if key.startswith("arm.") and key not in MODEL_RECIPE_KEYS:
             arm.pop(key, None)
             arm[key] = o
     return [*arm.values(), *MODEL_RECIPE_OVERRIDES]
@@ -388,8 +389,12 @@ class ModelPerArm:
         self.base_overrides = tuple(base_overrides)
         self.folder = Path(folder)
         self.params = params or IdentificationParams()  # the default excitation: the shipped model's
-        self.identified = 0
         self._paths: dict[str, Path] = {}
+
+    @property
+    def identified(self) -> int:
+        """How many arms were identified so far."""
+        return len(self._paths)
 
     def model_path(self, trial_overrides: Sequence[str]) -> Path:
         """The model file of the arm of ``trial_overrides`` (identified on first use; raises what the
@@ -404,7 +409,6 @@ class ModelPerArm:
             self.folder.mkdir(parents=True, exist_ok=True)
             path = self.folder / f"model_{len(self._paths):04d}.json"
             identify_arm(arm, self.params).model.save(path)
-            self.identified += 1
             self._paths[key] = path
         return self._paths[key]
 
@@ -454,8 +458,7 @@ def evaluate(trial: Trial, evaluator: Evaluator, seeds: Sequence[int], paper: di
         try:
             trial.model_path = str(evaluator.models.model_path(trial.overrides))
         except Exception as exc:  # an arm the identification refuses is a bad trial, not a crash of the search
-            trial.runs = [{"trial": trial.index, "gain": g, "seed": s, "transient": None, "stable": None,
-                           "wall_s": math.nan, "error": f"identification: {type(exc).__name__}: {exc}"}
+            trial.runs = [failed_run(trial.index, g, s, f"identification: {type(exc).__name__}: {exc}")
                           for g in GAINS for s in seeds]
             trial.cells = {}
             return trial
@@ -552,9 +555,8 @@ def objective_key(trial: Trial, objective: str) -> tuple[float, ...]:
     """What the search minimises: (score,) for ``mean``, (max_log, score) for ``max``, (worst, score) for
     ``worst`` (ties by the mean)."""
     check_objective(objective)
-    if objective == "mean":
-        return (trial.score,)
-    return (trial.max_log, trial.score) if objective == "max" else (trial.worst, trial.score)
+    figure = getattr(trial, OBJECTIVE_FIGURES[objective])
+    return (figure,) if objective == "mean" else (figure, trial.score)
 
 
 def best_trial(trials: Sequence[Trial], objective: str = "mean") -> Trial:
@@ -722,12 +724,12 @@ def calibrate(args: argparse.Namespace) -> int:
         if not p.choices and not p.low <= float(v) <= p.high:
             print(f"softsmith calibrate: warning: the base value {v:g} of {p.key} is outside the box "
                   f"[{p.low:g}, {p.high:g}]; trial 0 uses {p.from_unit(p.to_unit(v)):g}", file=sys.stderr)
-    if args.identify and any(o.split("=", 1)[0].strip() == "model.path" for o in base_overrides):
-        raise ConfigError("--identify identifies each trial's model; it cannot be combined with --set model.path")
     if args.identify and base_config.model.path:
-        raise ConfigError(f"--identify identifies each trial's model, but the config names one "
-                          f"(model.path = {base_config.model.path!r})")
-    mechanics = [p.key for p in space if p.key.startswith("arm.") and p.key not in _MODEL_INDEPENDENT_ARM_KEYS]
+        raise ConfigError(f"--identify identifies each trial's model; it cannot be combined with --set model.path "
+                          f"or a config that names one (model.path = {base_config.model.path!r})")
+    from experiments.identification import MODEL_RECIPE_KEYS
+
+    mechanics = [p.key for p in space if p.key.startswith("arm.") and p.key not in MODEL_RECIPE_KEYS]
     if mechanics and not args.identify:
         print(f"softsmith calibrate: warning: {', '.join(mechanics)} change the arm the controller's model was "
               "identified on, and every trial keeps the shipped model; --identify identifies it on each trial's "
@@ -750,12 +752,9 @@ def calibrate(args: argparse.Namespace) -> int:
         def on_trial(t: Trial) -> None:
             trials.append(t)
             best = best_trial(trials, args.objective)
-            if args.objective == "max":
-                bar.set_postfix(max_log=f"{t.max_log:.3f}", best=f"{best.max_log:.3f}/{best.score:.3f}")
-            elif args.objective == "worst":
-                bar.set_postfix(worst=f"{t.worst:.3f}", best=f"{best.worst:.3f}/{best.score:.3f}")
-            else:
-                bar.set_postfix(score=f"{t.score:.3f}", best=f"{best.score:.3f}")
+            figure = OBJECTIVE_FIGURES[args.objective]
+            bar.set_postfix({figure: f"{getattr(t, figure):.3f}",
+                             "best": "/".join(f"{v:.3f}" for v in objective_key(best, args.objective))})
             bar.update(1)
             # written after every trial: an interrupted search keeps what it found
             write_trials_csv(out / "trials.csv", space, trials)

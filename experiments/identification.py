@@ -39,6 +39,8 @@ STATE_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 #: applies them to each trial's arm.
 MODEL_RECIPE_OVERRIDES = ("arm.backlash_rad=0", "arm.damping_ratio=0.1", "arm.servo_lower_rad=0",
                           f"arm.servo_upper_rad={2.0 * math.pi!r}")
+#: the keys the recipe sets: the identified model does not depend on a run's values of these
+MODEL_RECIPE_KEYS = frozenset(o.split("=", 1)[0] for o in MODEL_RECIPE_OVERRIDES)
 
 
 @dataclass(frozen=True)
