@@ -29,7 +29,7 @@ def _commands(n: int) -> np.ndarray:
 
 
 def _run(ticks: int) -> tuple[float, np.ndarray]:
-    from services.sim.arm import Arm
+    from core.plant.arm import Arm
 
     arm = Arm(seed=0)
     u = _commands(ticks)
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> None:
         _interpreted_child(args.interpreted_child)
         return
 
-    from services.sim.arm import Arm, ArmParams
+    from core.plant.arm import Arm, ArmParams
 
     _run(10)  # warm-up: load (or compile) the numba kernels
     times = [_run(args.ticks)[0] for _ in range(args.repeats)]

@@ -36,7 +36,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from common.bus import BusConfig, MemoryBus, ZenohBus, zenoh_config  # noqa: E402
+from common.bus import BusConfig, MemoryBus  # noqa: E402
+from common.bus.zenoh_bus import ZenohBus, zenoh_config  # noqa: E402
 
 KEYS = {mode: (f"softsmith/bench/{mode}/ping", f"softsmith/bench/{mode}/pong") for mode in ("raw", "wrapper")}
 ALIVE = {mode: f"softsmith/bench/{mode}/alive" for mode in ("raw", "wrapper")}
@@ -203,11 +204,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs = [start(["-m", "common.router", "--listen", endpoint, "--log-level", "WARNING"])]
+    procs = [start(["-m", "deploy.router", "--listen", endpoint, "--log-level", "WARNING"])]
     times: dict[str, list[int]] = {"raw": [], "wrapper": []}
     try:
         cfg = BusConfig(connect=(endpoint,), connect_timeout_ms=10_000)
-        print(f"router: python -m common.router on {endpoint}; payload {SIZE_BYTES} B msgpack; loopback")
+        print(f"router: python -m deploy.router on {endpoint}; payload {SIZE_BYTES} B msgpack; loopback")
         with ZenohBus(cfg) as bus, zenoh.open(zenoh_config(cfg)) as session:
             procs += [
                 start([__file__, "--echo", mode, "--endpoint", endpoint]) for mode in ("raw", "wrapper")

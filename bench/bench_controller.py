@@ -13,9 +13,9 @@ import timeit
 
 import numpy as np
 
-from services.controller.controller import Controller, ControllerParams
-from services.controller.sindy import SindyModel
-from services.controller.trajectories import TrajectoryParams, make_trajectory
+from core.control.controller import Controller, ControllerParams
+from core.control.sindy import SindyModel
+from core.control.trajectories import TrajectoryParams, make_trajectory
 
 
 def per_call_us(fn, number: int) -> float:

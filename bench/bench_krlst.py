@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from bench.krlst_reference import ReferenceKRLST
-from services.predictor.krlst import KRLST
+from core.predict.krlst import KRLST
 
 BUDGET = 80
 N_OUTPUTS = 6

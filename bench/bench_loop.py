@@ -33,12 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from common import messages as msg
-from common.bus import BusConfig, ZenohBus
+from common.bus import BusConfig
+from common.bus.zenoh_bus import ZenohBus
 from common.topics import Topics
+from core.plant.arm import Arm
+from core.run.config import load_run_config
+from deploy.launcher import Stack, free_port, wait_port
 from experiments.closed_loop import run_experiment
-from experiments.config import load_experiment_config
-from experiments.launcher import Stack, free_port, wait_port
-from services.sim.arm import Arm
 
 N_TICKS = 1000
 
@@ -61,7 +62,7 @@ def _latency(path: str) -> tuple[np.ndarray, np.ndarray]:
     """(pose published -> command published, pose published -> command received) in ms over the
     real-time ticks for ``path``: "predictor" (controller + predictor), "controller" (controller alone)
     or "echo" (the floor); NaN where no command came."""
-    config = load_experiment_config()
+    config = load_run_config()
     with _router_stack() as stack:
         ctl = ["controller", "--robot", "bench", "--gain", "medium"]
         if path == "echo":
@@ -89,7 +90,7 @@ def _latency(path: str) -> tuple[np.ndarray, np.ndarray]:
             for k in range(N_TICKS):
                 next_t += 0.02
                 if k > 0:
-                    applied_pub.put(msg.encode(msg.ServoApplied(k - 1, time.time_ns(), u)))
+                    applied_pub.put(msg.encode(msg.ServoApplied(k - 1, time.time_ns(), goal_rad=u)))
                 t0 = time.perf_counter()
                 pose_ns = time.time_ns()
                 pose_pub.put(msg.encode(msg.Pose.from_vector(k, pose_ns, x)))
@@ -148,7 +149,7 @@ def _lockstep_rate() -> tuple[float, float]:
                "--duration", "20", "--no-viz", "--out", tmp, "--json"]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=True)
         summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    config = load_experiment_config([], ["protocol.duration_s=20"])
+    config = load_run_config([], ["protocol.duration_s=20"])
     res = run_experiment(config, method="ldn3", gain="medium", seed=0)
     return summary["realtime"]["ticks_per_s"], len(res.trace) / res.wall_s
 

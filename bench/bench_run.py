@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import time
 
+from core.control.sindy import SindyModel
+from core.run.config import load_run_config
 from experiments.closed_loop import run_experiment
-from experiments.config import load_experiment_config
-from services.controller.sindy import SindyModel
 
 
 def _best(config, model, method: str, repeats: int = 3) -> float:
@@ -24,7 +24,7 @@ def _best(config, model, method: str, repeats: int = 3) -> float:
 
 
 def main() -> None:
-    config = load_experiment_config()
+    config = load_run_config()
     model = SindyModel.load(config.model.resolved())
     run_experiment(config, method="ldn3", gain="medium", seed=99, model=model)  # warm-up
     n = int(round(config.protocol.duration_s / config.arm.dt_s))

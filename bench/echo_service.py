@@ -17,14 +17,13 @@ import numpy as np
 
 from common import messages as msg
 from common.bus import Bus
-from common.service import add_service_arguments, serve_args
+from common.service import Service, add_service_arguments, serve_args
 from common.topics import Topics
 
 
-class EchoService:
+class EchoService(Service):
     name = "echo"
-    poll_on_arrival = True  # passes run on Zenoh's receive thread (common.service, "Passes on arrival")
-    finished = False
+    poll_on_arrival = True  # as the hot-path services (docs/architecture.md, "Concurrency")
 
     def __init__(self, bus: Bus, topics: Topics) -> None:
         self._poses = bus.queue(topics.pose, 256)
@@ -36,7 +35,7 @@ class EchoService:
         busy = False
         for _key, payload in self._poses.drain():
             pose = msg.decode(payload, msg.Pose)
-            self._command_pub.put(msg.encode(msg.ServoCommand(pose.tick, time.time_ns(), self._goal_rad)))
+            self._command_pub.put(msg.encode(msg.ServoCommand(pose.tick, time.time_ns(), goal_rad=self._goal_rad)))
             self.answered += 1
             busy = True
         return busy
@@ -46,9 +45,6 @@ class EchoService:
 
     def status(self) -> dict[str, Any]:
         return {"service": self.name, "answered": self.answered}
-
-    def close(self) -> None:
-        pass
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,7 @@ dictionary (mu is (m, n_outputs), s02 an n-vector, prune score sum_o |(Q mu)_io|
 project's multi-output semantics; with one output it is the reference algorithm itself.
 
 It is the baseline of ``bench/bench_krlst.py`` and a second, independent implementation to compare
-``services.predictor.krlst.KRLST`` against.
+``core.predict.krlst.KRLST`` against.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ processes, for a given transmission-queue length (not part of ``python -m bench`
     python -m bench.recorder_loss --batches 2  --hogs 3 --duration 60      # Zenoh's default queues
     python -m bench.recorder_loss --batches 16 --hogs 3 --duration 60      # softsmith's (the default)
 
-Runs ``up`` in this process with ``experiments.launcher.TX_QUEUE_BATCHES`` set to ``--batches`` (so every
+Runs ``up`` in this process with ``deploy.launcher.TX_QUEUE_BATCHES`` set to ``--batches`` (so every
 process of the stack gets that queue length), ``--hogs`` busy-looping processes beside it, and prints one
 JSON line: per key, published (the publishers' own counters) minus recorded (the recorder's), without
 ``launcher/run`` (the launcher's start messages are not counted by a service), plus the late commands and
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="/tmp/recorder_loss", help="parent folder of the run folders")
     args = parser.parse_args(argv)
 
-    import experiments.launcher as launcher
+    import deploy.launcher as launcher
     from common import cli
 
     launcher.TX_QUEUE_BATCHES = args.batches

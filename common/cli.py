@@ -27,13 +27,13 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "tracker": ("services.tracker.service", "tracker", "the NDI Aurora tracker: tracker/pose with frame numbers"),
     "servos": ("services.servos.service", "servos",
                "the Dynamixel servo bus: safety clamp, watchdog, servos/applied and servos/state"),
-    "alive": ("experiments.launcher", "alive",
+    "alive": ("deploy.health", "alive",
               "exit 0 if the router answers and the named services are alive (for healthchecks)"),
     "predictor": ("services.predictor.service", "predictor", "the learned Smith predictor on the bus"),
     "controller": ("services.controller.service", "controller", "the STSMC controller on the bus"),
     "recorder": ("services.recorder.service", "recorder", "record the robot's namespace to MCAP"),
     "replay": ("services.recorder.service", "replay", "publish an MCAP recording on the bus again"),
-    "up": ("experiments.launcher", "up", "bring up router + services, run the protocol, collect the results"),
+    "up": ("deploy.launcher", "up", "bring up router + services, run the protocol, collect the results"),
     "study": ("experiments.study", "study", "run or resume the study: statistics, REPORT.md, figures, results.csv"),
     "identify": ("experiments.identify_cli", "identify",
                  "identify the SINDYc model (pysindy) by exciting the simulated arm or from a recording"),
@@ -68,7 +68,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 # subcommands with their own argparse ``main(argv)``
 PASSTHROUGH: dict[str, tuple[str, str]] = {
-    "router": ("common.router", "a Python Zenoh router (explicit endpoints, multicast scouting off)"),
+    "router": ("deploy.router", "a Python Zenoh router (explicit endpoints, multicast scouting off)"),
 }
 
 

@@ -8,11 +8,25 @@ parsed as TOML (``1e-3``, ``true``, ``[1, 2]``, ``"text"``), and a bare word is 
 
 Field types understood: bool, int, float, str, tuple[...] (from TOML arrays), nested dataclasses,
 ``X | None`` of these. Validation beyond types belongs in each dataclass's ``__post_init__``.
+
+**The one loader.** Every softsmith process reads the same files: ``config/default.toml`` <- each
+``--config`` file <- each ``--set`` override (:func:`read_tables`). Their top-level tables are listed in
+:data:`TABLES`; a name outside it is an error naming the valid ones, wherever the files are read. Each
+process then builds only the tables it owns (:func:`build_table`): the run's sections
+(:func:`core.run.config.run_config`), a service its own ``[<service>]`` table, a device service nothing
+else - so the tracker and servos services never import the plant or the learner. ``softsmith up``
+builds every table once before it starts anything.
+
+**Aliases.** A command-line flag such as ``--method`` stands for one or more config keys
+(:func:`alias_overrides`): it is turned into ``--set`` overrides appended after the user's, and a flag
+and a ``--set`` of the same key with different values are an error naming both.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -21,6 +35,26 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from common.errors import ConfigError
+
+#: the project's config folder and the defaults every process reads first
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
+DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
+
+#: every top-level table of the config files -> what it configures (docs/architecture.md has who reads it)
+TABLES: dict[str, str] = {
+    "arm": "the simulated plant (core.plant.arm.ArmParams)",
+    "observer": "the velocity observer (core.control.observer.ObserverParams)",
+    "controller": "STSMC, input estimator and gain (core.control.controller.ControllerParams)",
+    "predictor": "the learned Smith predictor (core.predict.smith.PredictorParams)",
+    "trajectory": "the reference (core.control.trajectories.TrajectoryParams)",
+    "protocol": "run length and phases (core.run.config.ProtocolParams)",
+    "model": "the SINDYc model file (core.run.config.ModelParams)",
+    "controller_service": "the controller service's fallbacks and watchdog",
+    "predictor_service": "the predictor service's health and snapshots",
+    "sim_service": "the simulated servos' watchdog",
+    "servos": "the Dynamixel bus, safety clamp and servo service timing (core.devices.tables.ServosConfig)",
+    "tracker": "the NDI Aurora and tracker service timing (core.devices.tables.TrackerConfig)",
+}
 
 T = TypeVar("T")
 
@@ -191,3 +225,93 @@ def load(
         data = merge(data, read_toml(p))
     data = apply_overrides(data, overrides)
     return build(cls, data)
+
+
+def read_tables(
+    paths: Iterable[str | Path] = (), overrides: Iterable[str] = (), *, defaults: bool = True
+) -> dict[str, Any]:
+    """The merged config data: ``config/default.toml`` (when ``defaults``) <- each file in ``paths`` <- each
+    ``--set`` override. A top-level name outside :data:`TABLES`, or one that is not a table, is an error."""
+    files = [DEFAULT_CONFIG] if defaults and DEFAULT_CONFIG.exists() else []
+    data: dict[str, Any] = {}
+    for p in [*files, *paths]:
+        data = merge(data, read_toml(p))
+    data = apply_overrides(data, overrides)
+    unknown = sorted(set(data) - set(TABLES))
+    if unknown:
+        raise ConfigError(f"unknown config table(s) {', '.join(unknown)}; valid: {', '.join(TABLES)}")
+    for name, value in data.items():
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{name}: expected a table, got {value!r}")
+    return data
+
+
+def build_table(tables: Mapping[str, Any], name: str, cls: type[T]) -> T:
+    """Table ``name`` of :func:`read_tables`' data as ``cls`` (defaults where it is absent)."""
+    if name not in TABLES:
+        raise ConfigError(f"{name} is not a config table; valid: {', '.join(TABLES)}")
+    return build(cls, tables.get(name, {}), prefix=name)
+
+
+def load_table(name: str, cls: type[T], paths: Iterable[str | Path] = (), overrides: Iterable[str] = ()) -> T:
+    """One table from the files and overrides (what a device service reads: its own table only)."""
+    return build_table(read_tables(paths, overrides), name, cls)
+
+
+def toml_value(value: Any) -> str:
+    """``value`` (bool, int, float, str or a list of them) as the TOML text of an override."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    raise ConfigError(f"{value!r} has no TOML form here")
+
+
+def alias_overrides(flags: Mapping[str, Mapping[str, Any]], overrides: Iterable[str]) -> list[str]:
+    """``overrides`` followed by the ``key=value`` overrides the given flags stand for.
+
+    ``flags`` maps a flag as the user gave it (``"--method ldn3"``) to the config keys it sets
+    (``{"predictor.features.method": "ldn3", ...}``). A ``--set`` of one of those keys with a different value
+    is an error naming both; the same value is accepted.
+    """
+    overrides = list(overrides)
+    given = {".".join(parts): value for parts, value in map(parse_override, overrides)}
+    extra = []
+    for flag, settings in flags.items():
+        for key, value in settings.items():
+            if key in given and given[key] != value:
+                raise ConfigError(f"{flag} sets {key} = {toml_value(value)}, but --set {key}={toml_value(given[key])} "
+                                  f"says otherwise: give one of them")
+            extra.append(f"{key}={toml_value(value)}")
+    return [*overrides, *extra]
+
+
+def check_positive(owner: str, obj: Any, names: Iterable[str], *, allow_zero: bool = False) -> None:
+    """ConfigError naming ``owner.name`` unless each field ``name`` of ``obj`` is finite and > 0 (>= 0 with
+    ``allow_zero``); written ``not (x > 0)`` so NaN fails too."""
+    for name in names:
+        value = getattr(obj, name)
+        ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+        if not (ok and (value >= 0 if allow_zero else value > 0)):
+            bound = ">= 0" if allow_zero else "positive"
+            raise ConfigError(f"{owner}.{name} must be {bound} and finite, got {value!r}")
+
+
+def check_count(owner: str, obj: Any, names: Iterable[str], *, minimum: int = 1) -> None:
+    """ConfigError naming ``owner.name`` unless each field ``name`` of ``obj`` is an integer >= ``minimum``."""
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not isinstance(value, int) or not value >= minimum:
+            raise ConfigError(f"{owner}.{name} must be an integer >= {minimum}, got {value!r}")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--config FILE`` (repeatable, merged over config/default.toml in order) and ``--set KEY=VALUE``."""
+    parser.add_argument("--config", action="append", default=[], metavar="FILE",
+                        help="TOML file(s) merged over config/default.toml, in order")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                        help="override one config value (TOML syntax), e.g. --set predictor.krlst.forgetting=0.998")

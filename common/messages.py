@@ -9,10 +9,11 @@ source clock of the producer when it made the message (monotonic or wall, the pr
 is never compared across machines). Arrays travel as lists of floats (2-D arrays as lists of rows),
 SI units, quaternions ``x, y, z, w``.
 
-Validation happens once, in the dataclass constructor, so a message built in Python and a message
-decoded from the bus obey the same rules: exact shapes, finite values (NaN/Inf rejected), exact
-types (``bool`` is not an ``int``; an ``int`` is accepted where a float is expected), ranges. A
-violation raises :class:`MessageRejected` (a :class:`~common.errors.MessageError`) whose ``reason``
+Fields after ``tick`` and ``stamp_ns`` are keyword-only (``ServoCommand(k, stamp_ns, goal_rad=u)``), so a
+call site says which array is which. Validation happens once, in the dataclass constructor, so a message
+built in Python and a message decoded from the bus obey the same rules: exact shapes, finite values
+(NaN/Inf rejected), exact types (``bool`` is not an ``int``; an ``int`` is accepted where a float is
+expected), ranges. A violation raises :class:`MessageRejected` (a :class:`~common.errors.MessageError`) whose ``reason``
 is one of :data:`REASONS`, which :class:`DecodeCounter` counts. :func:`decode` also rejects a wrong
 ``schema_version``, a wrong type tag, missing and unknown extra fields, and bytes that are not
 msgpack. Nothing else ever escapes :func:`decode` (property-tested on random and mutated bytes).
@@ -57,9 +58,9 @@ _INT64_MIN = -(2**63)
 _INT64_MAX = 2**63 - 1
 # Quaternions further than this from unit norm are rejected; closer ones are normalised.
 QUAT_NORM_TOLERANCE = 1e-3
-# Renormalise only when |q| is off by more than this, so normalising is idempotent and a decoded
-# message equals the encoded one bit for bit.
-_QUAT_RENORMALISE_ABOVE = 1e-12
+#: renormalise only when |q| is off by more than this, so normalising is idempotent and a decoded
+#: message equals the encoded one bit for bit
+QUAT_RENORMALISE_ABOVE = 1e-12
 
 M = TypeVar("M", bound="Message")
 
@@ -268,7 +269,7 @@ def _register(cls: type[M]) -> type[M]:
 
 
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Pose(Message):
     """Measured 6-D pose ``x_k`` of the arm tip at tick ``k`` (tracker or simulated arm).
 
@@ -296,7 +297,7 @@ class Pose(Message):
             raise MessageRejected(
                 "value", f"Pose.orientation_xyzw: norm {norm:.6g} is not 1 within {QUAT_NORM_TOLERANCE}"
             )
-        if abs(norm - 1.0) > _QUAT_RENORMALISE_ABOVE:
+        if abs(norm - 1.0) > QUAT_RENORMALISE_ABOVE:
             unit = q / norm
             unit.flags.writeable = False
             object.__setattr__(self, "orientation_xyzw", unit)
@@ -307,15 +308,30 @@ class Pose(Message):
     ) -> Pose:
         """Pose from ``x6 = [position_m (3), rotation vector rad (3)]`` (the controller's state vector)."""
         vec = _check_array("Pose", "x6", x6, (6,))
-        return cls(tick, stamp_ns, vec[:3], rotvec_to_quat(vec[3:]), frame=frame, valid=valid)
+        return cls(tick, stamp_ns, position_m=vec[:3], orientation_xyzw=rotvec_to_quat(vec[3:]), frame=frame,
+                   valid=valid)
 
     def to_vector(self) -> np.ndarray:
         """``[position_m, rotation vector rad]`` (6,), rotation vector with norm <= pi."""
         return np.concatenate([self.position_m, quat_to_rotvec(self.orientation_xyzw)])
 
 
+def pose_vector_as_transmitted(x6: np.ndarray) -> np.ndarray:
+    """``x6`` after a round trip through a :class:`Pose` message: ``Pose.from_vector(k, t, x6).to_vector()``
+    after encode and decode (msgpack carries float64 exactly), with the same arithmetic - rotation vector to
+    quaternion, renormalised only when its norm is off by more than :data:`QUAT_RENORMALISE_ABOVE` - but
+    without building the message. The in-process loop feeds its controller this, so it sees bit for bit what
+    the distributed controller decodes (``tests/test_up_integration.py``)."""
+    q = rotvec_to_quat(x6[3:])
+    x, y, z, w = q.tolist()
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if abs(norm - 1.0) > QUAT_RENORMALISE_ABOVE:
+        q = q / norm
+    return np.concatenate([x6[:3], quat_to_rotvec(q)])
+
+
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class ServoCommand(Message):
     """Servo goal positions ``u_k`` (6,) in rad, computed at tick ``k`` from ``x_k``."""
 
@@ -325,7 +341,7 @@ class ServoCommand(Message):
 
 
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class ServoApplied(Message):
     """Goals actually written to the servos for tick ``k`` (after the safety clamp), rad (6,).
 
@@ -338,7 +354,7 @@ class ServoApplied(Message):
 
 
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class ServoState(Message):
     """Servo feedback read at tick ``k``: present positions rad (6,), torque state, fault text ("" = none)."""
 
@@ -350,7 +366,7 @@ class ServoState(Message):
 
 
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Correction(Message):
     """Predictor output for the pose of tick ``k``: ``y_hat_k ~ x_{k+D} - x_k``.
 
@@ -367,7 +383,7 @@ class Correction(Message):
 
 
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class ControllerState(Message):
     """Controller state at tick ``k``: reference ``r_k``, error ``e_k = x_p,k - r_k``, ``x_p,k``, mode.
 
@@ -388,7 +404,7 @@ class ControllerState(Message):
 
 
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Reference(Message):
     """External reference for tick ``k``: ``pose`` (6,) [m, rotvec rad] and its ``rate`` (6,) per second."""
 
@@ -399,7 +415,7 @@ class Reference(Message):
 
 
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class PredictorStats(Message):
     """Predictor health after tick ``k``: dictionary size, training lag (ticks), mean predictive
     variance, number of model updates, of rejected training pairs and of relearns (the model was found
@@ -423,7 +439,7 @@ class PredictorStats(Message):
 
 
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class ArmShape(Message):
     """Backbone of the (simulated) arm at tick ``k``: ``points_m`` (n, 3), n >= 1, base to tip."""
 
@@ -436,7 +452,7 @@ RUN_COMMANDS = ("start", "stop")
 
 
 @_register
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class RunControl(Message):
     """Launcher command: ``command`` in ``RUN_COMMANDS`` for run ``run_id``; ``tick`` is the first (start)
     or last (stop) tick of the run."""

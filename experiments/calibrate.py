@@ -267,9 +267,9 @@ def _is_tuple(tp: Any) -> bool:
 def override_text(param: Param, value: float | str) -> str:
     """The ``--set`` text for one value (a tuple field gets a one-element array, a choice a TOML string - or
     the bare number when the field is an int, e.g. ``backtracking_steps=0|3``)."""
-    from experiments.config import ExperimentConfig
+    from core.run.config import RunConfig
 
-    tp = _field_type(ExperimentConfig, param.key)
+    tp = _field_type(RunConfig, param.key)
     if param.choices:
         if tp is int:
             try:
@@ -307,23 +307,23 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(config_paths: tuple[str, ...], base_overrides: tuple[str, ...]) -> None:
-    from experiments.config import load_experiment_config
-    from services.controller.sindy import SindyModel
+    from core.control.sindy import SindyModel
+    from core.run.config import load_run_config
 
     _WORKER["paths"] = config_paths
     _WORKER["base"] = base_overrides
-    config = load_experiment_config(config_paths, base_overrides)
+    config = load_run_config(config_paths, base_overrides)
     _WORKER["model_path"] = config.model.resolved()
     _WORKER["model"] = SindyModel.load(config.model.resolved())
 
 
 def run_job(job: RunJob) -> dict[str, Any]:
     """One baseline run of one trial (in a worker); a failure is a row with the error, not an exception."""
+    from core.run.config import load_run_config
     from experiments.closed_loop import run_experiment
-    from experiments.config import load_experiment_config
 
     try:
-        config = load_experiment_config(_WORKER["paths"], (*_WORKER["base"], *job.overrides))
+        config = load_run_config(_WORKER["paths"], (*_WORKER["base"], *job.overrides))
         model = _WORKER["model"] if config.model.resolved() == _WORKER["model_path"] else None
         result = run_experiment(config, method="baseline", gain=job.gain, seed=job.seed, model=model)
     except Exception as exc:  # a setting that makes the loop diverge is a bad trial, not a crash of the search
@@ -399,10 +399,10 @@ class ModelPerArm:
     def model_path(self, trial_overrides: Sequence[str]) -> Path:
         """The model file of the arm of ``trial_overrides`` (identified on first use; raises what the
         identification raises)."""
-        from experiments.config import load_experiment_config
+        from core.run.config import load_run_config
         from experiments.identification import MODEL_RECIPE_OVERRIDES, identify_arm
 
-        arm = load_experiment_config(self.config_paths,
+        arm = load_run_config(self.config_paths,
                                      (*self.base_overrides, *trial_overrides, *MODEL_RECIPE_OVERRIDES)).arm
         key = repr(arm)
         if key not in self._paths:
@@ -600,7 +600,7 @@ def write_runs_csv(path: Path, trials: Sequence[Trial]) -> None:
 
 def toml_snippet(space: Sequence[Param], trial: Trial) -> str:
     """The best values as TOML tables (for config/default.toml)."""
-    from experiments.config import ExperimentConfig
+    from core.run.config import RunConfig
 
     tables: dict[str, list[str]] = {}
     for p in space:
@@ -610,7 +610,7 @@ def toml_snippet(space: Sequence[Param], trial: Trial) -> str:
             text = json.dumps(str(v))
         else:
             text = f"{float(v):.6g}"
-            if _is_tuple(_field_type(ExperimentConfig, p.key)):
+            if _is_tuple(_field_type(RunConfig, p.key)):
                 text = f"[{text}]"
         tables.setdefault(table, []).append(f"{name} = {text}")
     return "\n\n".join(f"[{table}]\n" + "\n".join(lines) for table, lines in tables.items()) + "\n"
@@ -702,7 +702,7 @@ def _raise_interrupt(signum: int, frame: object) -> None:
 def calibrate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from experiments.config import ExperimentConfig, load_experiment_config
+    from core.run.config import RunConfig, load_run_config
 
     if args.trials < 0 or args.refine < 0:
         raise ConfigError("--trials and --refine must be >= 0")
@@ -711,12 +711,12 @@ def calibrate(args: argparse.Namespace) -> int:
     if len(set(keys)) != len(keys):
         raise ConfigError(f"a calibration parameter is given twice: {keys}")
     for p in space:
-        _field_type(ExperimentConfig, p.key)  # an unknown key is an error before any run
+        _field_type(RunConfig, p.key)  # an unknown key is an error before any run
     seeds = parse_seeds(args.seeds)
     base_overrides = list(args.overrides)
     if args.duration is not None:
         base_overrides.append(f"protocol.duration_s={float(args.duration)}")
-    base_config = load_experiment_config(args.config, base_overrides)
+    base_config = load_run_config(args.config, base_overrides)
     for p in space:
         # trial 0 is the base config clipped into the box: say so, or a --trials 0 re-measure silently
         # measures another setting than the one given with --set

@@ -10,43 +10,22 @@ One tick k (t_k = k dt), exactly the order the distributed system runs in:
 5. the arm applies u_k (clipped to the servo limits) and returns x_{k+1}; u_k enters its delay FIFO and
    first shows in x_{k+D}.
 
-The pose is taken as the tracker message carries it (see :func:`as_transmitted`). The trace records row
+The pose is taken as the tracker message carries it (:func:`common.messages.pose_vector_as_transmitted`); the
+parts are built by :mod:`core.run.parts`, as the services build theirs. The trace records row
 k after step 4; targets x_{k+D} - x_k are filled at the end from the measured poses.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
-import numpy as np
-
-from common.messages import _QUAT_RENORMALISE_ABOVE as QUAT_RENORMALISE_ABOVE
-from common.rotations import quat_to_rotvec, rotvec_to_quat
-from experiments.config import GAIN_CHOICES, METHOD_CHOICES, ExperimentConfig, check_choice
+from common.messages import pose_vector_as_transmitted as as_transmitted
+from core.control.sindy import SindyModel
+from core.run.config import RunConfig, gain_of, method_of, with_run
+from core.run.parts import initial_command_rad, load_model, make_arm, make_controller, make_observer, make_predictor
 from experiments.metrics import RunMetrics, run_metrics
 from experiments.trace import Trace
-from services.controller.controller import GAIN_FACTORS, Controller
-from services.controller.observer import VelocityObserver
-from services.controller.sindy import SindyModel
-from services.controller.trajectories import make_trajectory
-from services.predictor.smith import LearnedSmithPredictor
-from services.sim.arm import Arm
-
-
-def as_transmitted(x: np.ndarray) -> np.ndarray:
-    """x after a round trip through the Pose message (its orientation travels as a quaternion).
-
-    The same arithmetic as ``Pose.from_vector(k, t, x).to_vector()`` after encode/decode - rotation vector
-    to quaternion, renormalised only when its norm is off by more than the message's threshold (msgpack
-    carries float64 exactly) - without building the message (this runs every tick of every study run).
-    ``tests/test_up_integration.py`` holds it to the bus bit for bit.
-    """
-    q = rotvec_to_quat(x[3:])
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > QUAT_RENORMALISE_ABOVE:
-        q = q / norm
-    return np.concatenate([x[:3], quat_to_rotvec(q)])
 
 
 @dataclass(frozen=True)
@@ -69,63 +48,29 @@ class RunResult:
         }
 
 
-@dataclass
-class LoopParts:
-    """The pure objects of one run, built from one config and one seed."""
-
-    arm: Arm
-    observer: VelocityObserver
-    controller: Controller
-    predictor: LearnedSmithPredictor | None
-    n_ticks: int
-
-
-def build_parts(config: ExperimentConfig, *, method: str, gain: str, seed: int, model: SindyModel | None = None):
-    check_choice("method", method, METHOD_CHOICES)
-    check_choice("gain", gain, GAIN_CHOICES)
-    dt_s = config.arm.dt_s
-    arm = Arm(config.arm, seed=seed)
-    model = model or SindyModel.load(config.model.resolved())
-    x0 = arm.reset()
-    trajectory = make_trajectory(config.trajectory, as_transmitted(x0))
-    params = replace(config.controller, gain_factor_k1=GAIN_FACTORS[gain])
-    controller = Controller(
-        model, params, trajectory, dt_s=dt_s, lower_rad=arm.servo_lower_rad, upper_rad=arm.servo_upper_rad
-    )
-    observer = VelocityObserver(config.observer, dt_s)
-    predictor = None
-    if method != "baseline":
-        pred_params = config.predictor
-        if pred_params.features.method != method:
-            pred_params = replace(pred_params, features=replace(pred_params.features, method=method))
-        predictor = LearnedSmithPredictor(
-            pred_params, n_servos=arm.n_servos, delay_ticks=config.arm.delay_ticks, dt_s=dt_s
-        )
-    n_ticks = int(round(config.protocol.duration_s / dt_s))
-    return LoopParts(arm, observer, controller, predictor, n_ticks), x0
-
-
 def run_experiment(
-    config: ExperimentConfig,
+    config: RunConfig,
     *,
-    method: str,
-    gain: str,
     seed: int,
+    method: str | None = None,
+    gain: str | None = None,
     model: SindyModel | None = None,
 ) -> RunResult:
-    """Run one experiment in process and return its trace and the paper's metrics."""
+    """Run one experiment in process and return its trace and the paper's metrics.
+
+    ``method`` and ``gain`` (None: as ``config`` says) set their config keys first (:func:`with_run`)."""
     start = time.perf_counter()
-    parts, x = build_parts(config, method=method, gain=gain, seed=seed, model=model)
-    arm, observer, controller, predictor = parts.arm, parts.observer, parts.controller, parts.predictor
+    config = with_run(config, method=method, gain=gain)
     dt_s = config.arm.dt_s
-    u_rest = arm.initial_command_rad
-    observer.reset(as_transmitted(x))
-    controller.reset(u_rest, as_transmitted(x))
-    if predictor is not None:
-        predictor.reset(u_rest)
+    arm = make_arm(config, seed)
+    x = arm.reset()
+    x0 = as_transmitted(x)
+    observer = make_observer(config, x0)
+    controller = make_controller(config, x0, model=model or load_model(config))
+    predictor = make_predictor(config)
     meta = {
-        "method": method,
-        "gain": gain,
+        "method": method_of(config),
+        "gain": gain_of(config),
         "seed": seed,
         "trajectory": config.trajectory.name,
         "duration_s": config.protocol.duration_s,
@@ -133,10 +78,10 @@ def run_experiment(
         "delay_ticks": config.arm.delay_ticks,
         "transient_end_s": config.protocol.transient_end_s,
     }
-    tr = Trace.allocate(parts.n_ticks, meta)
+    tr = Trace.allocate(config.n_ticks, meta)
     true_x = arm.true_pose.copy()
-    u_prev = u_rest
-    for k in range(parts.n_ticks):
+    u_prev = initial_command_rad(config)
+    for k in range(config.n_ticks):
         # The pose as the tracker message carries it (rotation vector -> quaternion -> rotation vector),
         # so this loop and the distributed one see bit-identical inputs.
         x = as_transmitted(x)

@@ -8,39 +8,26 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.config import GAIN_CHOICES, METHOD_CHOICES, check_choice, load_experiment_config
+from common.config import add_config_arguments
+from core.run.config import METHOD_CHOICES, gain_of, load_run_config
+from core.run.flags import add_run_flags, run_overrides
 
 
 def _fmt(v: float | None) -> str:
     return "   -  " if v is None else f"{v:6.2f}"
 
 
-def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", action="append", default=[], metavar="FILE",
-                        help="TOML file(s) merged over config/default.toml, in order")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
-                        help="override one config value, e.g. --set predictor.krlst.forgetting=0.998")
+def add_seed_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the run's seed: the arm's parameter jitter and noise streams (default 0)")
 
 
 def add_experiment_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--method", default="ldn3", help=f"one of {', '.join(METHOD_CHOICES)} (default ldn3)")
-    parser.add_argument("--gain", default="medium", help=f"one of {', '.join(GAIN_CHOICES)} (default medium)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--trajectory", default=None, help="spiral_circle (default), figure_eight, lissajous, "
-                        "waypoints, hold")
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="run length in s (default 60)")
+    add_run_flags(parser)
+    add_seed_argument(parser)
     add_config_arguments(parser)
     parser.add_argument("--out", default="runs", help="folder for the trace and the figure (default runs/)")
-    parser.add_argument("--json", action="store_true", help="print one JSON summary object last")
-
-
-def _overrides(args: argparse.Namespace) -> list[str]:
-    extra = []
-    if getattr(args, "trajectory", None):
-        extra.append(f"trajectory.name={json.dumps(args.trajectory)}")
-    if getattr(args, "duration", None) is not None:
-        extra.append(f"protocol.duration_s={float(args.duration)}")
-    return [*args.overrides, *extra]
+    parser.add_argument("--json", action="store_true", help="print one JSON summary object last (on stdout)")
 
 
 def print_table(rows: list[dict], file=sys.stdout) -> None:
@@ -60,14 +47,12 @@ def experiment(args: argparse.Namespace) -> int:
     from experiments.closed_loop import run_experiment
     from experiments.plots import plot_run
 
-    check_choice("method", args.method, METHOD_CHOICES)
-    check_choice("gain", args.gain, GAIN_CHOICES)
-    config = load_experiment_config(args.config, _overrides(args))
-    result = run_experiment(config, method=args.method, gain=args.gain, seed=args.seed)
-    out = Path(args.out) / f"{args.method}-{args.gain}-seed{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    config = load_run_config(args.config, run_overrides(args))
+    result = run_experiment(config, seed=args.seed)
+    summary = result.summary()
+    out = Path(args.out) / f"{summary['method']}-{summary['gain']}-seed{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     trace_path = result.trace.save(out / "trace.npz")
     png_path = plot_run(result.trace, out / "run.png")
-    summary = result.summary()
     (out / "metrics.json").write_text(json.dumps(summary, indent=2))
     stream = sys.stderr if args.json else sys.stdout
     print_table([summary], file=stream)
@@ -78,11 +63,10 @@ def experiment(args: argparse.Namespace) -> int:
 
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--gain", default="medium")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--duration", type=float, default=None, metavar="S")
+    add_run_flags(parser, ("gain", "trajectory", "duration"))
+    add_seed_argument(parser)
     add_config_arguments(parser)
-    parser.add_argument("--out", default="runs")
+    parser.add_argument("--out", default="runs", help="parent folder of the demo's folder (default runs/)")
 
 
 def demo(args: argparse.Namespace) -> int:
@@ -90,21 +74,21 @@ def demo(args: argparse.Namespace) -> int:
     from experiments.closed_loop import run_experiment
     from experiments.plots import plot_comparison
 
-    check_choice("gain", args.gain, GAIN_CHOICES)
-    config = load_experiment_config(args.config, _overrides(args))
-    print(f"softsmith demo: the simulated two-module arm, spiral-then-circle protocol, {args.gain} gain, "
+    config = load_run_config(args.config, run_overrides(args))
+    gain = gain_of(config)
+    print(f"softsmith demo: the simulated two-module arm, {config.trajectory.name}, {gain} gain, "
           f"seed {args.seed}, {config.protocol.duration_s:g} s per run, each method in process")
     rows, traces = [], {}
     for method in METHOD_CHOICES:
-        result = run_experiment(config, method=method, gain=args.gain, seed=args.seed)
+        result = run_experiment(config, method=method, seed=args.seed)
         rows.append(result.summary())
         traces[method] = result.trace
         print(f"  {method:<9} done in {result.wall_s:.2f} s", flush=True)
     print_table(rows)
-    out = Path(args.out) / f"demo-{args.gain}-seed{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = Path(args.out) / f"demo-{gain}-seed{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(rows, indent=2))
-    fig = plot_comparison(traces, out / "comparison.png", title=f"{args.gain} gain, seed {args.seed}")
+    fig = plot_comparison(traces, out / "comparison.png", title=f"{gain} gain, seed {args.seed}")
     base = rows[0]["tracking_rms_mm"]["stable"]
     for r in rows[1:]:
         s = r["tracking_rms_mm"]["stable"]

@@ -3,7 +3,7 @@
 The arm starts at rest under ``arm.initial_command_rad`` (mid range: the centre of the workspace the
 experiments use), and a smooth random multisine excites every servo within +/- ``amplitude_rad`` of
 that command, over ``duration_s``. The poses it measures (with the tracker noise) and the commands that
-were applied are handed to :func:`services.controller.identify.identify_sindyc`, delay-aligned with the
+were applied are handed to :func:`core.control.identify.identify_sindyc`, delay-aligned with the
 arm's ``delay_ticks``. The result is a versioned JSON file (``config/sindyc_model.json`` ships with the
 project and is what the controller loads by default).
 
@@ -26,9 +26,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from common.errors import ConfigError, InputError
-from services.controller.identify import Identification, excitation_signal, identify_sindyc
-from services.controller.sindy import SindyModel
-from services.sim.arm import Arm, ArmParams
+from core.control.identify import Identification, excitation_signal, identify_sindyc
+from core.control.sindy import SindyModel
+from core.plant.arm import Arm, ArmParams
 
 STATE_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 

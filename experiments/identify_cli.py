@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import ConfigError, NumericalError
+from core.run.config import CONFIG_DIR, load_run_config
 from experiments.commands import add_config_arguments
-from experiments.config import CONFIG_DIR, load_experiment_config
 from experiments.identification import (
     STATE_NAMES,
     IdentificationParams,
@@ -138,7 +138,7 @@ def identify(args: argparse.Namespace) -> int:
     """The ``softsmith identify`` handler (see the module docstring)."""
     from experiments.recordings import load_recording
 
-    config = load_experiment_config(args.config, args.overrides)
+    config = load_run_config(args.config, args.overrides)
     excitation = {"duration_s": args.duration, "amplitude_rad": args.amplitude, "seed": args.seed}
     given = {k: v for k, v in excitation.items() if v is not None}
     params = replace(IdentificationParams(), holdout_fraction=args.holdout, **given)

@@ -33,7 +33,7 @@ import numpy as np
 from common import messages as msg
 from common.errors import RecordingError
 from common.topics import Topics
-from experiments.config import ExperimentConfig
+from core.run.config import RunConfig
 from experiments.trace import Trace
 from experiments.tuning import Recording
 
@@ -46,7 +46,7 @@ def load_recording(
     path: str | Path,
     *,
     robot: str = "sim0",
-    config: ExperimentConfig,
+    config: RunConfig,
     min_ticks: int = 0,
     allow_truncated: bool = False,
 ) -> Recording:
@@ -74,7 +74,7 @@ def load_recording(
     return Recording(pose, applied, applied[0].copy(), dt_s, delay_ticks)
 
 
-def _from_trace(path: Path, config: ExperimentConfig) -> tuple[np.ndarray, np.ndarray, float, int]:
+def _from_trace(path: Path, config: RunConfig) -> tuple[np.ndarray, np.ndarray, float, int]:
     try:
         trace = Trace.load(path)
     except RecordingError:
@@ -93,7 +93,7 @@ def _from_trace(path: Path, config: ExperimentConfig) -> tuple[np.ndarray, np.nd
 
 
 def _from_mcap(
-    path: Path, topics: Topics, config: ExperimentConfig, allow_truncated: bool
+    path: Path, topics: Topics, config: RunConfig, allow_truncated: bool
 ) -> tuple[np.ndarray, np.ndarray, float, int]:
     from services.recorder.mcap_io import read_mcap  # imported here: only MCAP files need the mcap package
 

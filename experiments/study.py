@@ -154,10 +154,10 @@ class RunContext:
 
 def load_context(spec: StudySpec) -> RunContext:
     """The default ``setup_fn``: the config (defaults <- files <- overrides <- duration) and the model."""
-    from experiments.config import load_experiment_config
-    from services.controller.sindy import SindyModel
+    from core.control.sindy import SindyModel
+    from core.run.config import load_run_config
 
-    config = load_experiment_config(spec.config_paths, spec.all_overrides())
+    config = load_run_config(spec.config_paths, spec.all_overrides())
     return RunContext(config, SindyModel.load(config.model.resolved()))
 
 
@@ -528,9 +528,9 @@ def spec_from_args(args: argparse.Namespace) -> StudySpec:
 
 def _figure_protocol(spec: StudySpec) -> dict[str, float]:
     """Spiral end and circle speed for the figures, from the runs' config (fails fast on a bad --set)."""
-    from experiments.config import load_experiment_config
+    from core.run.config import load_run_config
 
-    traj = load_experiment_config(spec.config_paths, spec.all_overrides()).trajectory
+    traj = load_run_config(spec.config_paths, spec.all_overrides()).trajectory
     return {"spiral_end_s": float(traj.spiral_s), "omega_rad_s": float(traj.omega_rad_s)}
 
 

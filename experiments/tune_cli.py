@@ -37,13 +37,13 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
+from core.predict.features import METHODS
+from core.predict.smith import PredictorParams
+from core.run.config import RunConfig, check_choice, load_run_config
 from experiments import tuning
 from experiments.commands import add_config_arguments
-from experiments.config import ExperimentConfig, check_choice, load_experiment_config
 from experiments.recordings import load_recording
 from experiments.tuning import Recording, TuneResult, prequential_xy_rms_mm, with_method
-from services.predictor.features import METHODS
-from services.predictor.smith import PredictorParams
 
 #: ticks each part must score after the warm-up (fewer make the RMS a noisy verdict)
 MIN_SCORED_TICKS = 50
@@ -65,7 +65,7 @@ class TuneReport:
 
 def tune_recording(
     rec: Recording,
-    config: ExperimentConfig,
+    config: RunConfig,
     *,
     method: str = "ldn3",
     trials: int = 60,
@@ -266,7 +266,7 @@ def tune(args: argparse.Namespace) -> int:
         raise ConfigError(f"--trials must be >= 1, got {args.trials}")
     if not (args.warmup >= 0 and math.isfinite(args.warmup)):
         raise ConfigError(f"--warmup must be >= 0 s, got {args.warmup}")
-    config = load_experiment_config(args.config, args.overrides)
+    config = load_run_config(args.config, args.overrides)
     if args.budget is not None:
         krlst = replace(config.predictor.krlst, budget=args.budget)
         config = replace(config, predictor=replace(config.predictor, krlst=krlst))

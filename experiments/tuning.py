@@ -16,11 +16,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from common.errors import ConfigError, RecordingError
-from experiments.config import ExperimentConfig
+from core.control.observer import VelocityObserver
+from core.predict.features import FeatureParams
+from core.predict.smith import LearnedSmithPredictor, PredictorParams
+from core.run.config import RunConfig
 from experiments.trace import Trace
-from services.controller.observer import VelocityObserver
-from services.predictor.features import FeatureParams
-from services.predictor.smith import LearnedSmithPredictor, PredictorParams
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ class Recording:
         return first, second
 
 
-def prequential_xy_rms_mm(rec: Recording, params: PredictorParams, config: ExperimentConfig, *,
+def prequential_xy_rms_mm(rec: Recording, params: PredictorParams, config: RunConfig, *,
                           warmup_ticks: int = 250) -> tuple[float, float]:
     """(modelling XY RMS, No-Pred XY RMS) in mm after ``warmup_ticks``, replaying ``rec`` online."""
     pred = LearnedSmithPredictor(params, n_servos=6, delay_ticks=rec.delay_ticks, dt_s=rec.dt_s)
@@ -124,7 +124,7 @@ class TuneResult:
 
 def tune(
     rec: Recording,
-    config: ExperimentConfig,
+    config: RunConfig,
     *,
     method: str = "ldn3",
     trials: int = 60,

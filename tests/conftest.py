@@ -7,8 +7,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from common.router import run_router
-from experiments.launcher import free_port
+from deploy.launcher import free_port
+from deploy.router import run_router
 
 ROUTER_DEADLINE_S = 10.0
 

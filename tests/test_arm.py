@@ -12,7 +12,7 @@ from scipy.optimize import curve_fit, least_squares
 
 from common.config import build
 from common.errors import ConfigError, InputError
-from services.sim.arm import Arm, ArmParams, ArmStep
+from core.plant.arm import Arm, ArmParams, ArmStep
 
 QUIET = dict(param_jitter=0.0, servo_noise_rad=0.0, tracker_noise_position_m=0.0, tracker_noise_angle_rad=0.0)
 

@@ -25,24 +25,23 @@ from common.bus import (
     ENV_CONNECT,
     ENV_LISTEN,
     ENV_MODE,
-    POLL_MAX_S,
     Bus,
     BusConfig,
     MemoryBus,
     MemoryHub,
     QueryError,
-    ZenohBus,
     check_endpoint,
     check_key,
     key_intersects,
     open_bus,
-    zenoh_config,
 )
+from common.bus.interface import POLL_MAX_S
+from common.bus.zenoh_bus import ZenohBus, zenoh_config
 from common.config import build
 from common.errors import BusError, ConfigError
-from common.router import main as router_main
-from common.router import run_router
 from common.topics import Topics
+from deploy.router import main as router_main
+from deploy.router import run_router
 
 REPO = Path(__file__).resolve().parents[1]
 T = Topics(robot="bustest")
@@ -627,7 +626,7 @@ def test_router_process_routes_and_stops_cleanly_on_signal(sig):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "common.router", "--listen", endpoint],
+        [sys.executable, "-m", "deploy.router", "--listen", endpoint],
         cwd=REPO,
         env=env,
         stdout=subprocess.PIPE,
@@ -658,7 +657,7 @@ def test_router_process_routes_and_stops_cleanly_on_signal(sig):
 def test_a_process_that_never_closes_its_bus_still_exits():
     """Regression: a waiting subscriber with an indirect Python callback kept the interpreter alive."""
     code = (
-        "from common.bus import BusConfig, ZenohBus\n"
+        "from common.bus import BusConfig\nfrom common.bus.zenoh_bus import ZenohBus\n"
         "bus = ZenohBus(BusConfig(mode='peer', connect=()))\n"
         "latest, queue = bus.latest('exit/test'), bus.queue('exit/**', 4)\n"
         "bus.publisher('exit/test').put(b'x')\n"

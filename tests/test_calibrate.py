@@ -13,6 +13,8 @@ import pytest
 
 from common.cli import main
 from common.errors import ConfigError
+from core.control.sindy import SindyModel
+from core.run.config import CONFIG_DIR, load_run_config
 from experiments.calibrate import (
     DEFAULT_SPACE,
     GAINS,
@@ -37,9 +39,7 @@ from experiments.calibrate import (
     search,
     worst_cell,
 )
-from experiments.config import CONFIG_DIR, load_experiment_config
 from experiments.identification import MODEL_RECIPE_OVERRIDES, IdentificationParams, identify_arm
-from services.controller.sindy import SindyModel
 
 PAPER = paper_baseline_row()
 
@@ -218,7 +218,7 @@ def test_overrides_are_valid_set_lines():
     disc = override_text(Param("controller.stsmc.discretisation", choices=("explicit", "implicit")), "implicit")
     assert (k1, backlash, disc) == ("controller.stsmc.k1=[1.5]", "arm.backlash_rad=0.3",
                                     'controller.stsmc.discretisation="implicit"')
-    cfg = load_experiment_config((), [k1, backlash, disc])
+    cfg = load_run_config((), [k1, backlash, disc])
     assert cfg.controller.stsmc.k1 == (1.5,) and cfg.arm.backlash_rad == 0.3
     assert cfg.controller.stsmc.discretisation == "implicit"
     with pytest.raises(ConfigError, match="valid: .*backlash_rad"):
@@ -227,7 +227,7 @@ def test_overrides_are_valid_set_lines():
 
 def test_the_default_space_holds_every_shipped_value():
     """So trial 0 of a plain re-measure (--trials 0 --refine 0) is config/default.toml itself, unclipped."""
-    shipped = load_experiment_config()
+    shipped = load_run_config()
     for p in DEFAULT_SPACE:
         assert p.low <= current_value(shipped, p) <= p.high, p.key
 
@@ -235,9 +235,9 @@ def test_the_default_space_holds_every_shipped_value():
 def test_integer_choices_are_bare_numbers_and_the_base_value_is_one_of_them():
     steps = parse_param("controller.estimator.backtracking_steps=0|3")
     assert override_text(steps, "3") == "controller.estimator.backtracking_steps=3"
-    assert load_experiment_config((), [override_text(steps, "3")]).controller.estimator.backtracking_steps == 3
-    assert current_value(load_experiment_config(), steps) == "0"  # default.toml: off
-    assert steps.from_unit(steps.to_unit(current_value(load_experiment_config(), steps))) == "0"
+    assert load_run_config((), [override_text(steps, "3")]).controller.estimator.backtracking_steps == 3
+    assert current_value(load_run_config(), steps) == "0"  # default.toml: off
+    assert steps.from_unit(steps.to_unit(current_value(load_run_config(), steps))) == "0"
     with pytest.raises(ConfigError, match="is an integer; choice 'many' is not"):
         override_text(Param("controller.estimator.backtracking_steps", choices=("0", "many")), "many")
 
@@ -258,7 +258,7 @@ def test_tiny_search_end_to_end(tmp_path: Path, capsys):
     assert len(runs) == 3 * len(GAINS)
     assert all(r["error"] == "" for r in runs)
     # the base trial holds the config's values (default.toml: k1 = 1.45, backlash 0.26 - clipped into the box)
-    base_cfg = load_experiment_config()
+    base_cfg = load_run_config()
     assert float(trials[0]["controller.stsmc.k1"]) == pytest.approx(min(max(base_cfg.controller.stsmc.k1[0], 1), 2))
     # each trial's score recomputed from its runs (one seed: the cell mean is the run's value)
     for t in trials:
@@ -272,7 +272,7 @@ def test_tiny_search_end_to_end(tmp_path: Path, capsys):
     assert set(best["cells_mm"]) == {f"{g}/{p}" for g in GAINS for p in PHASES}
     # the printed --set lines load, and give the best trial's values
     overrides = [line.removeprefix("--set ") for line in best["set"]]
-    cfg = load_experiment_config((), overrides)
+    cfg = load_run_config((), overrides)
     assert cfg.controller.stsmc.k1[0] == pytest.approx(best["values"]["controller.stsmc.k1"], rel=1e-5)
     assert cfg.arm.backlash_rad == pytest.approx(best["values"]["arm.backlash_rad"], rel=1e-5, abs=1e-9)
     captured = capsys.readouterr()
@@ -316,7 +316,7 @@ def test_model_per_arm_identifies_each_distinct_arm_once(tmp_path: Path):
     assert a == b and models.identified == 1
     c = models.model_path(("arm.bending_stiffness_nm_per_rad=0.4",))
     assert c != a and models.identified == 2
-    recipe_arm = load_experiment_config((), ("arm.bending_stiffness_nm_per_rad=0.4", *MODEL_RECIPE_OVERRIDES)).arm
+    recipe_arm = load_run_config((), ("arm.bending_stiffness_nm_per_rad=0.4", *MODEL_RECIPE_OVERRIDES)).arm
     assert recipe_arm.backlash_rad == 0 and recipe_arm.damping_ratio == 0.1
     np.testing.assert_array_equal(SindyModel.load(c).coefficients, identify_arm(recipe_arm, short).model.coefficients)
     assert not np.array_equal(SindyModel.load(a).coefficients, SindyModel.load(c).coefficients)
@@ -370,7 +370,7 @@ def test_identify_overrides_keep_the_last_arm_setting_and_end_with_the_recipe():
     got = identify_overrides(["arm.pretension_n=1", "controller.stsmc.k1=[2]", "arm.backlash_rad=0.5",
                               "arm.pretension_n=3", "arm.cable_stiffness_n_per_m=1500"])
     assert got == ["arm.pretension_n=3", "arm.cable_stiffness_n_per_m=1500", *MODEL_RECIPE_OVERRIDES]
-    arm = load_experiment_config((), got).arm
+    arm = load_run_config((), got).arm
     assert (arm.pretension_n, arm.backlash_rad, arm.damping_ratio) == (3, 0, 0.1)
 
 

@@ -19,10 +19,12 @@ from pathlib import Path
 import pytest
 
 from common import cli
-from common.bus import BusConfig, ZenohBus, check_endpoint, zenoh_config_entries
+from common.bus import BusConfig, check_endpoint
+from common.bus.config import zenoh_config_entries
+from common.bus.zenoh_bus import ZenohBus
 from common.errors import ConfigError
 from common.topics import Topics
-from experiments.launcher import free_port, stack_zenoh_config
+from deploy.launcher import free_port, stack_zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPOSE = ROOT / "docker-compose.yml"
@@ -321,7 +323,7 @@ def test_every_service_has_its_endpoint_and_nothing_scouts(compose):
 
 
 def test_every_process_runs_with_the_stacks_transmission_queues(compose):
-    """The 16 batches per priority `softsmith up` gives every process (experiments.launcher), shipped as
+    """The 16 batches per priority `softsmith up` gives every process (deploy.launcher), shipped as
     config/zenoh-stack.json5 and named by every container (router included), inside the image."""
     shipped = ROOT / "config" / "zenoh-stack.json5"
     assert json.loads(shipped.read_text()) == stack_zenoh_config()

@@ -14,11 +14,11 @@ import pytest
 
 from common.config import build
 from common.errors import ConfigError, InputError, NumericalError
-from services.controller.controller import GAIN_FACTORS, Controller, ControllerParams
-from services.controller.estimator import EstimatorParams, InputEstimator
-from services.controller.sindy import SindyModel, feature_names
-from services.controller.stsmc import STSMCParams, SuperTwisting
-from services.controller.trajectories import TrajectoryParams, make_trajectory
+from core.control.controller import GAIN_FACTORS, Controller, ControllerParams
+from core.control.estimator import EstimatorParams, InputEstimator
+from core.control.sindy import SindyModel, feature_names
+from core.control.stsmc import STSMCParams, SuperTwisting
+from core.control.trajectories import TrajectoryParams, make_trajectory
 
 DT = 0.02
 CENTER = np.array([0.0, 0.0, -0.3, 0.0, 0.0, 0.0])

@@ -14,17 +14,17 @@ import pytest
 
 from common import messages as msg
 from common.bus import MemoryBus, MemoryHub
+from common.config import build_table, read_tables
 from common.errors import ConfigError
-from common.service import load_with_service_sections
 from common.topics import Topics
-from experiments.config import ExperimentConfig, default_config_path, load_experiment_config
-from services.controller.controller import GAIN_FACTORS, Controller
+from core.control.controller import GAIN_FACTORS, Controller
+from core.control.sindy import SindyModel
+from core.control.trajectories import make_trajectory
+from core.plant.arm import Arm
+from core.run.config import load_run_config, run_config, with_run
 from services.controller.service import ControllerService, ControllerServiceParams
-from services.controller.sindy import SindyModel
-from services.controller.trajectories import make_trajectory
-from services.sim.arm import Arm
 
-CONFIG = load_experiment_config([], [])
+CONFIG = load_run_config([], [])
 MODEL = SindyModel.load(CONFIG.model.resolved())
 DT = CONFIG.arm.dt_s
 X0 = Arm(CONFIG.arm, seed=0).reset()
@@ -51,7 +51,7 @@ class Harness:
         self.applied_pub = spy.publisher(self.topics.servo_applied)
         self.run_pub = spy.publisher(self.topics.run_control)
         self.token = spy.liveliness_token(self.topics.alive("predictor")) if predictor_alive else None
-        self.ctl = ControllerService(MemoryBus(self.hub), CONFIG, gain="high", use_predictor=True,
+        self.ctl = ControllerService(MemoryBus(self.hub), with_run(CONFIG, method="ldn3", gain="high"),
                                      lockstep=False, topics=self.topics, model=MODEL, params=params)
         self.twin: Controller | None = None
 
@@ -71,7 +71,7 @@ class Harness:
         return p
 
     def correction(self, k: int, delta: np.ndarray, variance: np.ndarray, healthy: bool = True) -> None:
-        self.correction_pub.put(msg.encode(msg.Correction(k, 0, delta, variance, healthy)))
+        self.correction_pub.put(msg.encode(msg.Correction(k, 0, delta_pose=delta, variance=variance, healthy=healthy)))
 
     def out(self) -> list[tuple[msg.ServoCommand, msg.ControllerState]]:
         cmds = [msg.decode(p, msg.ServoCommand) for _k, p in self.commands.drain()]
@@ -199,7 +199,7 @@ def test_tracker_stale_stops_commanding_reports_and_resumes_from_the_held_goal()
     assert h.commands.drain() == [] and h.states.drain() == []  # nothing commanded while blind
     # the servos' watchdog meanwhile moved them; the applied goal says where they are
     held = U0 - 0.3
-    h.applied_pub.put(msg.encode(msg.ServoApplied(60, 0, held)))
+    h.applied_pub.put(msg.encode(msg.ServoApplied(60, 0, goal_rad=held)))
     k = 80
     p = h.pose(k)
     h.ctl.poll(last + 3.0)
@@ -220,7 +220,7 @@ def test_invalid_poses_are_not_acted_on_and_count_as_silence():
     h.ctl.poll(0.0)
     h.expect(0, p, None, "none")
     for k in range(1, 10):
-        bad = msg.Pose(k, 0, p.position_m, p.orientation_xyzw, valid=False)
+        bad = msg.Pose(k, 0, position_m=p.position_m, orientation_xyzw=p.orientation_xyzw, valid=False)
         h.pose_pub.put(msg.encode(bad))
         h.ctl.poll(k * DT)
     assert h.out() == [] and h.ctl.invalid_poses == 9
@@ -232,7 +232,7 @@ def test_no_tracker_watch_after_the_run_stopped():
     p = h.pose(0)
     h.ctl.poll(0.0)
     h.expect(0, p, None, "none")
-    h.run_pub.put(msg.encode(msg.RunControl(0, 0, "stop", "r")))
+    h.run_pub.put(msg.encode(msg.RunControl(0, 0, command="stop", run_id="r")))
     h.ctl.poll(5.0)
     assert h.ctl.status()["tracker"] == "ok" and h.states.drain() == []
 
@@ -245,11 +245,9 @@ def test_params_are_validated_and_load_from_their_own_table(tmp_path):
     toml = tmp_path / "run.toml"
     toml.write_text("[controller_service]\nvariance_gate = true\n[sim_service]\nwatchdog_s = 0.2\n"
                     "[arm]\ndelay_ticks = 7\n")
-    config, own = load_with_service_sections(
-        ExperimentConfig, [toml], ["controller_service.max_position_std_m=0.02"],
-        {"controller_service": ControllerServiceParams}, defaults=[default_config_path()])
-    assert own["controller_service"] == ControllerServiceParams(variance_gate=True, max_position_std_m=0.02)
-    assert config == CONFIG  # the other service's table is set aside, the rest is the run's config
+    tables = read_tables([toml], ["controller_service.max_position_std_m=0.02"])
+    own = build_table(tables, "controller_service", ControllerServiceParams)
+    assert own == ControllerServiceParams(variance_gate=True, max_position_std_m=0.02)
+    assert run_config(tables) == CONFIG  # the other service's table is set aside, the rest is the run's config
     with pytest.raises(ConfigError, match="controller_service.max_std"):
-        load_with_service_sections(ExperimentConfig, [], ["controller_service.max_std=1"],
-                                   {"controller_service": ControllerServiceParams})
+        build_table(read_tables([], ["controller_service.max_std=1"]), "controller_service", ControllerServiceParams)

@@ -34,25 +34,37 @@ import pytest
 from common import cli
 from common import messages as msg
 from common.bus import MemoryBus, MemoryHub
+from common.config import load_table
 from common.errors import ConfigError
 from common.rotations import quat_to_rotvec
 from common.topics import Topics
-from experiments.config import CONFIG_DIR, load_experiment_config
-from experiments.launcher import _split_device_overrides
+from core.devices.safety import SafetyParams
+from core.devices.tables import ServosConfig, TrackerConfig
+from core.plant.arm import Arm
+from core.run.config import CONFIG_DIR, load_run_config
+from deploy.launcher import load_stack_config
 from services.servos.dynamixel import DynamixelBus
-from services.servos.safety import SafetyParams
-from services.servos.service import ServosConfig, ServosService, load_servos_config
-from services.sim.arm import Arm
+from services.servos.service import ServosService
 from services.sim.device_service import DeviceSimService, load_device_sim_config
 from services.sim.devices import VirtualAurora, VirtualDynamixelBus
 from services.tracker.aurora import AuroraTracker
-from services.tracker.service import TrackerConfig, TrackerService, load_tracker_config
+from services.tracker.service import TrackerService
 
 EMULATED = CONFIG_DIR / "emulated.toml"
 TOPICS = Topics("dev0")
 HALF_TICK_RAD = math.pi / 4096
 TOP_RAD = 2 * math.pi * 4095 / 4096  # the top of the emulated calibration
-SAFETY = load_servos_config([EMULATED]).safety
+def servos_table(paths, overrides=()) -> ServosConfig:
+    """The ``[servos]`` table as the servos service builds it."""
+    return load_table("servos", ServosConfig, paths, overrides)
+
+
+def tracker_table(paths, overrides=()) -> TrackerConfig:
+    """The ``[tracker]`` table as the tracker service builds it."""
+    return load_table("tracker", TrackerConfig, paths, overrides)
+
+
+SAFETY = servos_table([EMULATED]).safety
 LO_RAD, HI_RAD = SAFETY.lower_rad[0], SAFETY.upper_rad[0]  # the clamp's range (the arm's)
 SAFE_RAD = SAFETY.safe_pose_rad[0]
 IDLE_S = 0.0002  # what serve() sleeps after an idle pass
@@ -78,7 +90,7 @@ def decode_all(queue, cls):
 
 
 def test_emulated_calibration_maps_the_arms_range_onto_one_servo_turn():
-    servos = load_servos_config([EMULATED])
+    servos = servos_table([EMULATED])
     experiment, sim_servos, _aurora = load_device_sim_config([EMULATED])
     assert sim_servos == servos.bus  # emulator and driver read one calibration
     ticks = servos.bus.tick_map()
@@ -97,21 +109,21 @@ def test_emulated_calibration_maps_the_arms_range_onto_one_servo_turn():
     assert servos.safety.lower_rad == (arm.servo_lower_rad,) * 6, stale
     assert servos.safety.upper_rad == (arm.servo_upper_rad,) * 6, stale
     assert servos.safety.safe_pose_rad == (arm.initial_command_rad,) * 6
-    tracker = load_tracker_config([EMULATED])
+    tracker = tracker_table([EMULATED])
     assert tracker.pace == "frames" and not tracker.aurora.break_reset
 
 
 def test_config_errors_name_the_key():
     assert ServosConfig().bus.port and TrackerConfig().aurora.port  # every default is valid on its own
     with pytest.raises(ConfigError, match="servos.rate_hz"):
-        load_servos_config([EMULATED], ["servos.rate_hz=nan"])
+        servos_table([EMULATED], ["servos.rate_hz=nan"])
     with pytest.raises(ConfigError, match="servos.bus.bad_key"):
-        load_servos_config([EMULATED], ["servos.bus.bad_key=1"])
-    with pytest.raises(ConfigError, match="unknown config key servo\\b"):
-        load_tracker_config([EMULATED], ["servo.rate_hz=1"])
+        servos_table([EMULATED], ["servos.bus.bad_key=1"])
+    with pytest.raises(ConfigError, match="unknown config table\\(s\\) servo\\b"):
+        tracker_table([EMULATED], ["servo.rate_hz=1"])
     with pytest.raises(ConfigError, match="tracker.pace"):
-        load_tracker_config([EMULATED], ["tracker.pace=sometimes"])
-    base = load_servos_config([EMULATED])
+        tracker_table([EMULATED], ["tracker.pace=sometimes"])
+    base = servos_table([EMULATED])
     with pytest.raises(ConfigError, match="exceed its calibration limits"):
         dataclasses.replace(base, safety=SafetyParams(upper_rad=(2 * math.pi,) * 6))
     with pytest.raises(ConfigError, match="6 servos"):
@@ -122,9 +134,12 @@ def test_config_errors_name_the_key():
     assert cli.main(["up", "--lockstep", "--set", "servos.rate_hz=20"]) == 2  # lockstep = the sim on the bus
     assert cli.main(["sim", "--devices", "bus", "--devices-file", "x.json"]) == 2
     assert cli.main(["servos", "--lockstep"]) == 2 and cli.main(["tracker", "--lockstep"]) == 2
-    # the experiment services never see the device tables: the launcher routes those overrides
-    assert _split_device_overrides(["arm.dt_s=0.02", "servos.rate_hz=20", " tracker.poll_hz = 100"]) == (
-        ["arm.dt_s=0.02"], ["servos.rate_hz=20", " tracker.poll_hz = 100"])
+    # a device service builds its own table only; the launcher builds them all, so it names a bad key anywhere
+    assert servos_table([EMULATED], ["arm.no_such_key=1"]).rate_hz == 50.0
+    with pytest.raises(ConfigError, match="arm.no_such_key"):
+        load_stack_config([str(EMULATED)], ["arm.no_such_key=1"])
+    with pytest.raises(ConfigError, match="tracker.aurora.bad_key"):
+        load_stack_config([str(EMULATED)], ["tracker.aurora.bad_key=1"])
 
 
 # --- servos service ----------------------------------------------------------------------------------
@@ -132,7 +147,7 @@ def test_config_errors_name_the_key():
 
 @pytest.fixture
 def vbus(tmp_path):
-    cfg = load_servos_config([EMULATED])
+    cfg = servos_table([EMULATED])
     # ideal servos (present follows goal), starting at the centre tick = the arm's start command pi
     bus = VirtualDynamixelBus(cfg.bus.ids, calibration=cfg.bus.calibrations(), follow_goals=True,
                               initial_ticks=2048, link_path=str(tmp_path / "ttyDXL"))
@@ -145,7 +160,7 @@ class ServoRig:
     """ServosService on a memory bus, a spy session, and the test's clock for the service."""
 
     def __init__(self, vbus: VirtualDynamixelBus, **overrides):
-        cfg = load_servos_config([EMULATED], [f"servos.bus.port={json.dumps(vbus.link_path)}"])
+        cfg = servos_table([EMULATED], [f"servos.bus.port={json.dumps(vbus.link_path)}"])
         self.config = dataclasses.replace(cfg, **overrides)
         hub = MemoryHub()
         self.service = ServosService(MemoryBus(hub), self.config, topics=TOPICS)
@@ -167,7 +182,7 @@ class ServoRig:
             self.at(self.t + step)
 
     def command(self, tick: int, goal) -> None:
-        self.commands.put(msg.encode(msg.ServoCommand(tick, time.time_ns(), np.asarray(goal, dtype=float))))
+        self.commands.put(msg.encode(msg.ServoCommand(tick, time.time_ns(), goal_rad=np.asarray(goal, dtype=float))))
 
     def sent_goal_rad(self, writes: int) -> np.ndarray:
         """The emulated servos' goals once ``writes`` sync writes have arrived (they have no reply)."""
@@ -325,7 +340,7 @@ class AuroraRig:
         self.frame = 100
         self.aurora = VirtualAurora(lambda: (self.x.copy(), self.frame), link_path=str(tmp_path / "ttyAUR"))
         self.aurora.open()
-        cfg = load_tracker_config([EMULATED], [f"tracker.aurora.port={json.dumps(self.aurora.port)}"])
+        cfg = tracker_table([EMULATED], [f"tracker.aurora.port={json.dumps(self.aurora.port)}"])
         self.config: TrackerConfig = dataclasses.replace(cfg, **overrides)
         hub = MemoryHub()
         self.service = TrackerService(MemoryBus(hub), self.config, topics=TOPICS, wait_start=wait_start)
@@ -410,17 +425,18 @@ def test_runs_start_and_stop_publishing(aurora_rig):
     rig = aurora_rig(wait_start=True)
     rig.polls_pass(5)
     assert rig.got == [] and rig.service.connected
-    rig.control.put(msg.encode(msg.RunControl(0, 0, "start", "run-a")))
+    rig.control.put(msg.encode(msg.RunControl(0, 0, command="start", run_id="run-a")))
     assert rig.wait_poses(1)
     assert (rig.got[0].tick, rig.got[0].frame) == (0, 100)  # the current frame starts the run at once
-    rig.control.put(msg.encode(msg.RunControl(0, 0, "start", "run-a")))  # the launcher re-sends: no restart
+    rig.control.put(msg.encode(msg.RunControl(0, 0, command="start",
+                                              run_id="run-a")))  # the launcher re-sends: no restart
     rig.frame = 101
     assert rig.wait_poses(2) and rig.got[1].tick == 1
-    rig.control.put(msg.encode(msg.RunControl(1, 0, "stop", "run-a")))
+    rig.control.put(msg.encode(msg.RunControl(1, 0, command="stop", run_id="run-a")))
     rig.frame = 102
     rig.polls_pass(3)
     assert len(rig.got) == 2 and not rig.service.publishing
-    rig.control.put(msg.encode(msg.RunControl(0, 0, "start", "run-b")))
+    rig.control.put(msg.encode(msg.RunControl(0, 0, command="start", run_id="run-b")))
     assert rig.wait_poses(3)
     assert (rig.got[2].tick, rig.got[2].frame) == (0, 102)  # a new run counts from 0 again
 
@@ -445,9 +461,9 @@ def test_unplugged_tracker_is_reported_and_recovered(aurora_rig):
 
 
 def test_arm_behind_the_devices_steps_like_the_arm_in_process(tmp_path):
-    config, servos, aurora = load_device_sim_config([EMULATED])
+    config, servos, aurora = load_device_sim_config([EMULATED], ["protocol.duration_s=0.12"])
     hub = MemoryHub()
-    sim = DeviceSimService(MemoryBus(hub), config, servos, aurora, seed=4, n_ticks=6, topics=TOPICS,
+    sim = DeviceSimService(MemoryBus(hub), config, servos, aurora, seed=4, topics=TOPICS,
                            link_dir=tmp_path / "dev")
     spy = MemoryBus(hub)
     control = spy.queue(TOPICS.run_control, 16)
@@ -464,7 +480,7 @@ def test_arm_behind_the_devices_steps_like_the_arm_in_process(tmp_path):
             assert np.allclose(drv.read_present(), np.pi, atol=HALF_TICK_RAD)
             tool = tracker.poll()
             assert tool.frame == 0 and np.allclose(tool.position_m, x_ref[:3], atol=1e-6)
-            start.put(msg.encode(msg.RunControl(0, 0, "start", "r1")))
+            start.put(msg.encode(msg.RunControl(0, 0, command="start", run_id="r1")))
             t = 0.0
             sim.poll(t)
             assert sim.started
@@ -537,7 +553,7 @@ def test_up_with_emulated_devices_tracks_like_the_sim(tmp_path):
 
     summary = _up(tmp_path, "--devices", "pty")
     _check_pty_run(summary)
-    config = load_experiment_config([], [f"protocol.duration_s={E2E_S}"])
+    config = load_run_config([], [f"protocol.duration_s={E2E_S}"])
     ref = run_experiment(config, method="baseline", gain="high", seed=2)
     got, want = summary["tracking_rms_mm"]["transient"], ref.metrics.tracking_rms_mm["transient"]
     print(f"tracking RMS (transient): emulated devices {got:.2f} mm, in process {want:.2f} mm")

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import serial
 
-from services.servos import protocol as p
+from core.devices import aurora_protocol as ap
+from core.devices import dynamixel_protocol as p
 from services.sim.devices import VirtualAurora, VirtualDynamixelBus
-from services.tracker import aurora_protocol as ap
 
 # --- helpers ------------------------------------------------------------------------------------
 

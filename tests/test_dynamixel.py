@@ -12,8 +12,9 @@ import pytest
 
 from common.config import build
 from common.errors import ConfigError, DeviceError, InputError
-from services.servos import protocol as p
-from services.servos.dynamixel import DynamixelBus, DynamixelParams, ServoCalibration, _PacketHandler
+from core.devices import dynamixel_protocol as p
+from core.devices.dynamixel_protocol import DynamixelParams, ServoCalibration
+from services.servos.dynamixel import DynamixelBus, _PacketHandler
 from services.sim.devices import VirtualDynamixelBus
 
 RNG = np.random.default_rng(20240611)

@@ -7,8 +7,8 @@ import pytest
 
 from common.config import build
 from common.errors import ConfigError, InputError, NumericalError
-from services.controller.estimator import EstimatorParams, InputEstimator
-from services.controller.sindy import SindyModel, feature_names
+from core.control.estimator import EstimatorParams, InputEstimator
+from core.control.sindy import SindyModel, feature_names
 
 DT = 0.02
 LOWER, UPPER = -np.ones(6), np.ones(6)

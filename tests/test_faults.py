@@ -5,7 +5,7 @@ messages on every topic - nothing raises, each rejection is counted exactly (ora
 on each payload the service consumes), and the service still does its job afterwards. The decoders
 themselves are property-tested on random and mutated bytes in ``tests/test_messages.py``.
 
-Slow part (``-m slow``; subprocesses through ``experiments.launcher.Stack`` on loopback): kill -9 the
+Slow part (``-m slow``; subprocesses through ``deploy.launcher.Stack`` on loopback): kill -9 the
 predictor mid-run (the controller falls back within the tick; a restarted predictor resumes from its
 snapshot and its corrections are taken again), kill the controller (the sim's servo watchdog holds, then
 parks the servos), kill and restart the router (everything reconnects, the run goes on), pause the pose
@@ -19,6 +19,7 @@ import json
 import os
 import signal
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import msgpack
@@ -32,14 +33,19 @@ from common.bus import MemoryBus, MemoryHub, QueryError
 from common.errors import InputError, MessageError
 from common.service import _config_query
 from common.topics import Topics
-from experiments.config import load_experiment_config
+from core.plant.arm import Arm
+from core.run.config import load_run_config, with_run
 from services.controller.service import ControllerService
 from services.predictor.service import PredictorService
 from services.recorder.service import RecorderService
-from services.sim.arm import Arm
 from services.sim.service import SimService
 
-CONFIG = load_experiment_config([], [])
+CONFIG = load_run_config([], [])
+
+
+def with_ticks(config, n_ticks: int):
+    """``config`` with a protocol of ``n_ticks`` ticks (the sim serves that many)."""
+    return replace(config, protocol=replace(config.protocol, duration_s=n_ticks * config.arm.dt_s))
 TOPICS = Topics("flt")
 X0 = Arm(CONFIG.arm, seed=0).reset()
 KEYS = sorted(TOPICS.streams().values())
@@ -49,15 +55,15 @@ def _samples() -> list[msg.Message]:
     v6 = np.linspace(0.1, 0.6, 6)
     return [
         msg.Pose.from_vector(3, 1, X0),
-        msg.ServoCommand(3, 1, np.full(6, 3.0)),
-        msg.ServoApplied(3, 1, np.full(6, 3.0)),
-        msg.ServoState(3, 1, v6, True, ""),
-        msg.Correction(3, 1, v6 * 1e-3, v6 * 1e-6, True),
-        msg.ControllerState(3, 1, v6, v6, v6, "fresh"),
-        msg.Reference(3, 1, X0, np.zeros(6)),
-        msg.PredictorStats(3, 1, 4, 1, 0.5, 10, 0),
-        msg.ArmShape(3, 1, np.zeros((5, 3))),
-        msg.RunControl(0, 1, "start", "other-run"),
+        msg.ServoCommand(3, 1, goal_rad=np.full(6, 3.0)),
+        msg.ServoApplied(3, 1, goal_rad=np.full(6, 3.0)),
+        msg.ServoState(3, 1, present_rad=v6, torque_on=True, fault=""),
+        msg.Correction(3, 1, delta_pose=v6 * 1e-3, variance=v6 * 1e-6, healthy=True),
+        msg.ControllerState(3, 1, reference=v6, error=v6, predicted_pose=v6, mode="fresh"),
+        msg.Reference(3, 1, pose=X0, rate=np.zeros(6)),
+        msg.PredictorStats(3, 1, dictionary_size=4, training_lag_ticks=1, mean_variance=0.5, updates=10, rejected=0),
+        msg.ArmShape(3, 1, points_m=np.zeros((5, 3))),
+        msg.RunControl(0, 1, command="start", run_id="other-run"),
     ]
 
 
@@ -129,8 +135,8 @@ def expected_rejections(items, queues: dict[str, type[msg.Message]],
 
 @pytest.fixture(scope="module")
 def controller_rig():
-    return Rig(lambda bus: ControllerService(bus, CONFIG, gain="medium", use_predictor=True, lockstep=False,
-                                             topics=TOPICS))
+    return Rig(lambda bus: ControllerService(bus, with_run(CONFIG, method="ldn3", gain="medium"),
+                                             lockstep=False, topics=TOPICS))
 
 
 @FUZZ
@@ -145,10 +151,11 @@ def test_controller_survives_malformed_bursts(controller_rig, items):
     latest = {TOPICS.servo_applied: msg.ServoApplied}
     assert ctl.decode.rejected - before == expected_rejections(items, queues, latest)
     # still controlling: a valid pose of a new tick is commanded
-    k = ctl._last_tick + 1000
+    k = ctl.join.last_tick + 1000
     rig.out.drain()
     rig.pubs[TOPICS.pose].put(msg.encode(msg.Pose.from_vector(k, 0, X0)))
-    rig.pubs[TOPICS.correction].put(msg.encode(msg.Correction(k, 0, np.zeros(6), np.full(6, 1e-6), True)))
+    correction = msg.Correction(k, 0, delta_pose=np.zeros(6), variance=np.full(6, 1e-6), healthy=True)
+    rig.pubs[TOPICS.correction].put(msg.encode(correction))
     ctl.run_over = False
     ctl.poll(time.monotonic())
     commands = [msg.decode(p, msg.ServoCommand) for key, p in rig.out.drain() if key == TOPICS.servo_command]
@@ -157,7 +164,7 @@ def test_controller_survives_malformed_bursts(controller_rig, items):
 
 @pytest.fixture(scope="module")
 def predictor_rig():
-    rig = Rig(lambda bus: PredictorService(bus, CONFIG, method="ldn3", lockstep=False, topics=TOPICS))
+    rig = Rig(lambda bus: PredictorService(bus, with_run(CONFIG, method="ldn3"), lockstep=False, topics=TOPICS))
     yield rig
     rig.service.close()
 
@@ -171,7 +178,7 @@ def test_predictor_survives_malformed_bursts(predictor_rig, items):
     rig.burst(items, time.monotonic())
     queues = {TOPICS.pose: msg.Pose, TOPICS.servo_applied: msg.ServoApplied}
     assert svc.decode.rejected - before == expected_rejections(items, queues, {})
-    k = svc._last_tick + 1000
+    k = svc.join.last_tick + 1000
     rig.out.drain()
     rig.pubs[TOPICS.pose].put(msg.encode(msg.Pose.from_vector(k, 0, X0)))
     svc.poll(time.monotonic())
@@ -181,8 +188,8 @@ def test_predictor_survives_malformed_bursts(predictor_rig, items):
 
 @pytest.fixture(scope="module")
 def sim_rig():
-    rig = Rig(lambda bus: SimService(bus, CONFIG, seed=0, lockstep=False, n_ticks=10**9, topics=TOPICS))
-    rig.pubs[TOPICS.run_control].put(msg.encode(msg.RunControl(0, 0, "start", "fuzz")))
+    rig = Rig(lambda bus: SimService(bus, with_ticks(CONFIG, 10**9), seed=0, lockstep=False, topics=TOPICS))
+    rig.pubs[TOPICS.run_control].put(msg.encode(msg.RunControl(0, 0, command="start", run_id="fuzz")))
     rig.service.poll(0.0)
     assert rig.service.started
     return rig
@@ -216,10 +223,10 @@ def test_recorder_records_every_burst_message_without_decoding(tmp_path):
 
 
 def test_config_writes_are_checked_and_rejected_cleanly():
-    rig = Rig(lambda bus: SimService(bus, CONFIG, seed=0, lockstep=False, n_ticks=10, topics=TOPICS))
+    rig = Rig(lambda bus: SimService(bus, with_ticks(CONFIG, 10), seed=0, lockstep=False, topics=TOPICS))
     with pytest.raises(InputError, match="--fault-injection"):
         _config_query(rig.service, b'{"pose_paused": true}')  # off unless asked for
-    rig = Rig(lambda bus: SimService(bus, CONFIG, seed=0, lockstep=False, n_ticks=10, topics=TOPICS,
+    rig = Rig(lambda bus: SimService(bus, with_ticks(CONFIG, 10), seed=0, lockstep=False, topics=TOPICS,
                                      fault_injection=True))
     sim = rig.service
     assert json.loads(_config_query(sim, None))["pose_paused"] is False
@@ -235,7 +242,7 @@ def test_config_writes_are_checked_and_rejected_cleanly():
     bus.poll_queries()
     with pytest.raises(QueryError, match="JSON object"):
         pending.result()
-    ctl = ControllerService(MemoryBus(rig.hub), CONFIG, gain="low", use_predictor=False, lockstep=False,
+    ctl = ControllerService(MemoryBus(rig.hub), with_run(CONFIG, method="baseline", gain="low"), lockstep=False,
                             topics=TOPICS)
     with pytest.raises(InputError, match="no runtime configuration"):
         _config_query(ctl, b"{}")
@@ -264,8 +271,9 @@ class LiveStack:
     session of the test that watches the bus."""
 
     def __init__(self, tmp: Path, *, recorder: bool = False, duration_s: float = 600.0):
-        from common.bus import BusConfig, ZenohBus
-        from experiments.launcher import Stack, free_port, wait_port
+        from common.bus import BusConfig
+        from common.bus.zenoh_bus import ZenohBus
+        from deploy.launcher import Stack, free_port, wait_port
 
         self.port = free_port()
         self.stack = Stack(tmp, self.port, "live")
@@ -295,7 +303,7 @@ class LiveStack:
         start = self.bus.publisher(self.topics.run_control)
 
         def started():
-            start.put(msg.encode(msg.RunControl(0, time.time_ns(), "start", "live")))
+            start.put(msg.encode(msg.RunControl(0, time.time_ns(), command="start", run_id="live")))
             return self.status("sim").get("started")
 
         _wait(started, 30.0, "the sim to start", poll_s=0.2)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError, InputError
-from services.predictor.features import FeatureBuilder, FeatureParams
-from services.predictor.ldn import LDN, LDNParams
+from core.predict.features import FeatureBuilder, FeatureParams
+from core.predict.ldn import LDN, LDNParams
 
 
 def test_history_is_newest_first_servo_major():

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError, InputError
-from services.controller.identify import excitation_signal, identify_sindyc
-from services.controller.sindy import SindyModel, feature_names
+from core.control.identify import excitation_signal, identify_sindyc
+from core.control.sindy import SindyModel, feature_names
 
 DT = 0.02
 D = 7

@@ -24,7 +24,10 @@ import pytest
 from common import messages as m
 from common.cli import main
 from common.topics import Topics
-from experiments.config import load_experiment_config
+from core.control.identify import aligned_rows, excitation_signal
+from core.control.sindy import SindyModel, feature_names, n_library_terms
+from core.plant.arm import Arm
+from core.run.config import load_run_config
 from experiments.identification import (
     IdentificationParams,
     excite_arm,
@@ -33,10 +36,7 @@ from experiments.identification import (
     multi_step_error,
 )
 from experiments.trace import Trace
-from services.controller.identify import aligned_rows, excitation_signal
-from services.controller.sindy import SindyModel, feature_names, n_library_terms
 from services.recorder.mcap_io import McapRecorder
-from services.sim.arm import Arm
 
 WEIGHTS = "controller.estimator.residual_weights=[1.0, 1.0, 0.0, 0.0, 0.0, 0.0]"
 SETS = ["--set", WEIGHTS, "--set", "controller.estimator.damping_mu=0.05"]
@@ -46,7 +46,7 @@ NAMES = feature_names(6, 6)
 
 @pytest.fixture(scope="module")
 def config():
-    return load_experiment_config([], [WEIGHTS, "controller.estimator.damping_mu=0.05"])
+    return load_run_config([], [WEIGHTS, "controller.estimator.damping_mu=0.05"])
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def _save_mcap(path, x, u):
     with McapRecorder(path) as rec:
         for k in range(x.shape[0]):
             rec.write(t.pose, m.encode(m.Pose.from_vector(k, k, x[k])), k)
-            rec.write(t.servo_applied, m.encode(m.ServoApplied(k, k, u[k])), k)
+            rec.write(t.servo_applied, m.encode(m.ServoApplied(k, k, goal_rad=u[k])), k)
     return path
 
 

@@ -12,7 +12,7 @@ from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
 from common.errors import InputError
-from services.sim import kinematics as kin
+from core.plant import kinematics as kin
 
 L0 = 0.20
 D = 0.02

@@ -12,7 +12,7 @@ import pytest
 
 from common.config import build
 from common.errors import ConfigError, InputError
-from services.predictor.krlst import KRLST, KRLSTParams, gaussian_kernel
+from core.predict.krlst import KRLST, KRLSTParams, gaussian_kernel
 
 ROOT = Path(__file__).resolve().parents[1]
 LORENZ = ROOT / "tests" / "data" / "lorenz.dat"

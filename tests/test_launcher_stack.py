@@ -8,10 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from common.bus import ENV_CONFIG_FILE, BusConfig, ZenohBus, zenoh_config
+from common.bus import ENV_CONFIG_FILE, BusConfig
+from common.bus.zenoh_bus import ZenohBus, zenoh_config
 from common.errors import ConfigError
-from common.security import make_deployment, tx_queue_config
-from experiments.launcher import TX_QUEUE_BATCHES, Stack, free_port, stack_zenoh_config
+from deploy.security import make_deployment, tx_queue_config
+from deploy.stack import TX_QUEUE_BATCHES, Stack, free_port, stack_zenoh_config
 
 PRIORITIES = {"control", "real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low",
               "background"}
@@ -51,7 +52,7 @@ def test_secured_stack_gives_each_child_its_identity(tmp_path):
 
 
 def test_certs_command_writes_the_queue_setting(tmp_path, capsys):
-    from common import security
+    from deploy import security
 
     assert security.main(["certs", "--out", str(tmp_path / "a"), "--robot", "st0", "--tx-queue-batches", "8"]) == 0
     files = json.loads(capsys.readouterr().out)

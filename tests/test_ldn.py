@@ -8,7 +8,7 @@ import scipy.signal
 
 from common.config import build
 from common.errors import ConfigError, InputError
-from services.predictor.ldn import LDN, LDNBank, LDNParams, discretise_zoh, ldn_matrices
+from core.predict.ldn import LDN, LDNBank, LDNParams, discretise_zoh, ldn_matrices
 
 # reference/algorithms.md: p = 3, theta = 0.14 s, dt = 0.02 s.
 A_D_REF = np.array([[0.869169, -0.135983, -0.070540], [0.407949, 0.531760, -0.250886], [-0.352700, 0.418143, 0.429946]])

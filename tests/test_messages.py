@@ -153,22 +153,26 @@ def test_rotations_reject_bad_input(fn, bad):
 def _samples() -> list[m.Message]:
     v6 = RNG.normal(size=6)
     return [
-        m.Pose(7, 140_000_000, [0.1, -0.2, 0.35], Rotation.from_rotvec([0.2, 0.1, -0.3]).as_quat()),
-        m.Pose(0, 0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], frame=2, valid=False),
-        m.ServoCommand(8, 160_000_000, RNG.normal(size=6)),
-        m.ServoApplied(8, 160_000_001, RNG.normal(size=6)),
-        m.ServoState(9, 180_000_000, RNG.normal(size=6), True, ""),
-        m.ServoState(9, 180_000_000, RNG.normal(size=6), False, "overload on id 3 \u26a0"),
-        m.Correction(10, 200_000_000, v6, np.abs(RNG.normal(size=6)), True),
+        m.Pose(7, 140_000_000, position_m=[0.1, -0.2, 0.35], orientation_xyzw=Rotation.from_rotvec([0.2, 0.1,
+                                                                                                    -0.3]).as_quat()),
+        m.Pose(0, 0, position_m=[0.0, 0.0, 0.0], orientation_xyzw=[0.0, 0.0, 0.0, 1.0], frame=2, valid=False),
+        m.ServoCommand(8, 160_000_000, goal_rad=RNG.normal(size=6)),
+        m.ServoApplied(8, 160_000_001, goal_rad=RNG.normal(size=6)),
+        m.ServoState(9, 180_000_000, present_rad=RNG.normal(size=6), torque_on=True, fault=""),
+        m.ServoState(9, 180_000_000, present_rad=RNG.normal(size=6), torque_on=False,
+                     fault="overload on id 3 \u26a0"),
+        m.Correction(10, 200_000_000, delta_pose=v6, variance=np.abs(RNG.normal(size=6)), healthy=True),
         m.ControllerState(
-            11, 220_000_000, RNG.normal(size=6), RNG.normal(size=6), RNG.normal(size=6), "fresh"
+            11, 220_000_000, reference=RNG.normal(size=6), error=RNG.normal(size=6),
+            predicted_pose=RNG.normal(size=6), mode="fresh"
         ),
-        m.Reference(12, 240_000_000, RNG.normal(size=6), RNG.normal(size=6)),
-        m.PredictorStats(13, 260_000_000, 120, 7, 1.5e-4, 1000, 3),
-        m.ArmShape(14, 280_000_000, RNG.normal(size=(21, 3))),
-        m.ArmShape(14, 280_000_000, [[1, 2, 3]]),
-        m.RunControl(0, 1, "start", "run-0001"),
-        m.RunControl(2**63 - 1, 2**63 - 1, "stop", ""),
+        m.Reference(12, 240_000_000, pose=RNG.normal(size=6), rate=RNG.normal(size=6)),
+        m.PredictorStats(13, 260_000_000, dictionary_size=120, training_lag_ticks=7, mean_variance=1.5e-4,
+                         updates=1000, rejected=3),
+        m.ArmShape(14, 280_000_000, points_m=RNG.normal(size=(21, 3))),
+        m.ArmShape(14, 280_000_000, points_m=[[1, 2, 3]]),
+        m.RunControl(0, 1, command="start", run_id="run-0001"),
+        m.RunControl(2**63 - 1, 2**63 - 1, command="stop", run_id=""),
     ]
 
 
@@ -196,7 +200,7 @@ def test_round_trip_is_exact(msg):
 
 
 def test_wire_layout_of_a_pose():
-    pose = m.Pose(3, 42, [1.0, 2.0, 3.0], [0.0, 0.0, 0.0, 1.0], frame=1, valid=True)
+    pose = m.Pose(3, 42, position_m=[1.0, 2.0, 3.0], orientation_xyzw=[0.0, 0.0, 0.0, 1.0], frame=1, valid=True)
     wire = msgpack.unpackb(m.encode(pose), raw=False)
     assert wire == {
         "schema_version": 1,
@@ -209,7 +213,7 @@ def test_wire_layout_of_a_pose():
         "valid": True,
     }
     assert all(type(x) is float for x in wire["position_m"])
-    shape = msgpack.unpackb(m.encode(m.ArmShape(0, 0, [[1, 2, 3], [4, 5, 6]])), raw=False)
+    shape = msgpack.unpackb(m.encode(m.ArmShape(0, 0, points_m=[[1, 2, 3], [4, 5, 6]])), raw=False)
     assert shape["points_m"] == [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
     assert m.SCHEMA_VERSION == 1
 
@@ -228,23 +232,23 @@ def test_pose_vector_round_trip_matches_scipy():
 
 def test_pose_quaternion_is_normalised_or_rejected():
     q = Rotation.from_rotvec([0.3, 0.2, 0.1]).as_quat()
-    near = m.Pose(1, 1, [0, 0, 0], q * (1 + 5e-4))
+    near = m.Pose(1, 1, position_m=[0, 0, 0], orientation_xyzw=q * (1 + 5e-4))
     assert abs(np.linalg.norm(near.orientation_xyzw) - 1.0) < 1e-15
     assert np.allclose(near.orientation_xyzw, q, atol=1e-15)
     # the decoder normalises too: hand-made payload with a slightly long quaternion
-    wire = m.Pose(1, 1, [0, 0, 0], q).to_wire()
+    wire = m.Pose(1, 1, position_m=[0, 0, 0], orientation_xyzw=q).to_wire()
     wire["orientation_xyzw"] = (q * (1 - 8e-4)).tolist()
     decoded = m.decode(msgpack.packb(wire), m.Pose)
     assert abs(np.linalg.norm(decoded.orientation_xyzw) - 1.0) < 1e-15
     for factor in (1 + 2e-3, 1 - 2e-3, 0.0, 1e300):
         with pytest.raises(m.MessageRejected) as info:
-            m.Pose(1, 1, [0, 0, 0], q * factor)
+            m.Pose(1, 1, position_m=[0, 0, 0], orientation_xyzw=q * factor)
         assert info.value.reason == "value"
 
 
 def test_messages_are_immutable():
     src = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
-    cmd = m.ServoCommand(1, 1, src)
+    cmd = m.ServoCommand(1, 1, goal_rad=src)
     src[0] = 99.0
     assert cmd.goal_rad[0] == 1.0  # copied on construction
     with pytest.raises(ValueError):
@@ -371,14 +375,14 @@ def test_decode_counter_counts_reasons():
 
 def test_constructor_rejects_like_the_decoder():
     with pytest.raises(m.MessageRejected) as info:
-        m.ServoCommand(1, 1, np.zeros(5))
+        m.ServoCommand(1, 1, goal_rad=np.zeros(5))
     assert info.value.reason == "shape"
     with pytest.raises(m.MessageRejected) as info:
-        m.ServoCommand(1, 1, np.array([1, 0, 0, 0, 0, 0], dtype=bool))
+        m.ServoCommand(1, 1, goal_rad=np.array([1, 0, 0, 0, 0, 0], dtype=bool))
     assert info.value.reason == "field_type"
     with pytest.raises(m.MessageRejected):
-        m.ServoCommand(np.int64(-1), 1, np.zeros(6))
-    assert m.ServoCommand(np.int64(3), 1, np.zeros(6, dtype=np.float32)).tick == 3
+        m.ServoCommand(np.int64(-1), 1, goal_rad=np.zeros(6))
+    assert m.ServoCommand(np.int64(3), 1, goal_rad=np.zeros(6, dtype=np.float32)).tick == 3
     with pytest.raises(MessageError):
         m.encode({"tick": 1})  # type: ignore[arg-type]
 
@@ -454,7 +458,8 @@ def test_field_mutations_raise_only_message_error(msg, data):
 
 
 def test_predictor_stats_carry_relearns_and_older_payloads_without_them_still_decode():
-    stats = m.PredictorStats(13, 260_000_000, 120, 7, 1.5e-4, 1000, 3, relearns=2)
+    stats = m.PredictorStats(13, 260_000_000, dictionary_size=120, training_lag_ticks=7, mean_variance=1.5e-4,
+                             updates=1000, rejected=3, relearns=2)
     assert m.decode(m.encode(stats), m.PredictorStats).relearns == 2
     old = msgpack.packb({k: v for k, v in stats.to_wire().items() if k != "relearns"})  # before the field
     assert m.decode(old, m.PredictorStats).relearns == 0

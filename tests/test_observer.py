@@ -7,7 +7,7 @@ import pytest
 
 from common.config import build
 from common.errors import ConfigError, InputError
-from services.controller.observer import ObserverParams, VelocityObserver
+from core.control.observer import ObserverParams, VelocityObserver
 
 DT = 0.02
 

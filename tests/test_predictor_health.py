@@ -19,16 +19,16 @@ from common import messages as msg
 from common.bus import MemoryBus, MemoryHub
 from common.errors import ConfigError, InputError, RecordingError
 from common.topics import Topics
-from experiments.config import load_experiment_config
+from core.predict.features import FeatureParams
+from core.predict.smith import LearnedSmithPredictor, NormalisationParams, PredictorParams
+from core.run.config import load_run_config, with_run
 from services.predictor import snapshot as snap
-from services.predictor.features import FeatureParams
 from services.predictor.service import PredictorService, PredictorServiceParams
-from services.predictor.smith import LearnedSmithPredictor, NormalisationParams, PredictorParams
 from services.predictor.snapshot import load_snapshot, resume_from, save_snapshot
 
 D = 7
 DT = 0.02
-CONFIG = load_experiment_config([], [])
+CONFIG = load_run_config([], [])
 
 
 def make(method: str = "ldn3", **norm) -> LearnedSmithPredictor:
@@ -219,13 +219,13 @@ class Bench:
         self.stats = spy.queue(self.topics.predictor_stats, 10_000)
         self.pose_pub = spy.publisher(self.topics.pose)
         self.applied_pub = spy.publisher(self.topics.servo_applied)
-        self.svc = PredictorService(MemoryBus(hub), CONFIG, method="ldn3", lockstep=lockstep,
+        self.svc = PredictorService(MemoryBus(hub), with_run(CONFIG, method="ldn3"), lockstep=lockstep,
                                     topics=self.topics, params=params, snapshot_path=snapshot_path)
 
     def tick(self, k: int, now_s: float = 0.0) -> list[msg.Correction]:
         x, _v, u = inputs(k)
         if k > 0:
-            self.applied_pub.put(msg.encode(msg.ServoApplied(k - 1, 0, inputs(k - 1)[2])))
+            self.applied_pub.put(msg.encode(msg.ServoApplied(k - 1, 0, goal_rad=inputs(k - 1)[2])))
         self.pose_pub.put(msg.encode(msg.Pose.from_vector(k, 0, x)))
         self.svc.poll(now_s)
         return [msg.decode(p, msg.Correction) for _k, p in self.corrections.drain()]

@@ -29,11 +29,12 @@ def _traffic(n: int = 3000) -> list[tuple[str, int, bytes]]:
         if kind == 0:
             key, payload = T.pose, m.encode(m.Pose.from_vector(k, t_ns, RNG.normal(size=6) * 0.1))
         elif kind == 1:
-            key, payload = T.servo_command, m.encode(m.ServoCommand(k, t_ns, RNG.normal(size=6)))
+            key, payload = T.servo_command, m.encode(m.ServoCommand(k, t_ns, goal_rad=RNG.normal(size=6)))
         elif kind == 2:
-            key, payload = T.correction, m.encode(m.Correction(k, t_ns, RNG.normal(size=6), np.ones(6), True))
+            key, payload = T.correction, m.encode(m.Correction(k, t_ns, delta_pose=RNG.normal(size=6),
+                                                               variance=np.ones(6), healthy=True))
         elif kind == 3:
-            key, payload = T.arm_shape, m.encode(m.ArmShape(k, t_ns, RNG.normal(size=(1 + k % 30, 3))))
+            key, payload = T.arm_shape, m.encode(m.ArmShape(k, t_ns, points_m=RNG.normal(size=(1 + k % 30, 3))))
         else:
             key, payload = T.alive("viz"), RNG.bytes(int(RNG.integers(0, 300)))  # any bytes, even empty
         out.append((key, t_ns, payload))

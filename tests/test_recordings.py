@@ -13,12 +13,12 @@ from common import messages as m
 from common.cli import main
 from common.errors import ConfigError, RecordingError
 from common.topics import Topics
-from experiments.config import ExperimentConfig
+from core.run.config import RunConfig
 from experiments.recordings import load_recording
 from experiments.trace import Trace
 from services.recorder.mcap_io import McapRecorder
 
-CONFIG = ExperimentConfig()
+CONFIG = RunConfig()
 N = 300
 
 
@@ -47,7 +47,8 @@ def _save_mcap(path, pose, applied, *, robot="sim0", first_tick=0, skip_pose=(),
             if row not in skip_pose:
                 rec.write(t.pose, m.encode(m.Pose.from_vector(k, stamp, pose[row])), stamp)
             if row not in skip_applied:
-                rec.write(applied_key or t.servo_applied, m.encode(m.ServoApplied(k, stamp, applied[row])), stamp)
+                rec.write(applied_key or t.servo_applied, m.encode(m.ServoApplied(k, stamp, goal_rad=applied[row])),
+                          stamp)
     return path
 
 
@@ -196,7 +197,7 @@ def test_mcap_lost_poses_and_undecodable_payloads(tmp_path):
     with McapRecorder(bad) as rec:
         for k in range(50):
             rec.write(Topics().pose, b"\x93garbage", k)
-            rec.write(Topics().servo_applied, m.encode(m.ServoApplied(k, k, applied[k])), k)
+            rec.write(Topics().servo_applied, m.encode(m.ServoApplied(k, k, goal_rad=applied[k])), k)
     with pytest.raises(RecordingError, match="50 messages, none decodes; last error"):
         load_recording(bad, config=CONFIG)
 

@@ -20,8 +20,9 @@ def test_recorder_then_replay_gives_the_same_messages(tmp_path):
     sent = []
     for k in range(300):
         for key, m in ((topics.pose, msg.Pose.from_vector(k, k, [0.01 * k, 0, -0.4, 0, 0, 0.001 * k])),
-                       (topics.servo_command, msg.ServoCommand(k, k, [3.0 + 0.001 * k] * 6)),
-                       (topics.correction, msg.Correction(k, k, [0.001] * 6, [1e-6] * 6, True))):
+                       (topics.servo_command, msg.ServoCommand(k, k, goal_rad=[3.0 + 0.001 * k] * 6)),
+                       (topics.correction, msg.Correction(k, k, delta_pose=[0.001] * 6, variance=[1e-6] * 6,
+                                                          healthy=True))):
             payload = msg.encode(m)
             pubs[key].put(payload)
             sent.append((key, payload))

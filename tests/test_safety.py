@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from common.config import apply_overrides, build
 from common.errors import ConfigError, InputError
-from services.servos.safety import STATUSES, SafetyParams, ServoSafety
+from core.devices.safety import STATUSES, SafetyParams, ServoSafety
 
 P2 = SafetyParams(lower_rad=(-1.0, 0.0), upper_rad=(1.0, 2.0), max_rate_rad_s=2.0, watchdog_s=0.1,
                   safe_after_s=0.5, safe_pose_rad=(0.0, 1.0), safe_approach_rad_s=1.0)

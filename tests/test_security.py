@@ -21,9 +21,12 @@ import pytest
 
 from common import cli
 from common import messages as msg
-from common.bus import ENV_CONFIG_FILE, ENV_CONNECT, BusConfig, ZenohBus, check_endpoint, zenoh_config
+from common.bus import ENV_CONFIG_FILE, ENV_CONNECT, BusConfig, check_endpoint
+from common.bus.zenoh_bus import ZenohBus, zenoh_config
 from common.errors import BusError, ConfigError
-from common.security import (
+from common.topics import Topics
+from deploy.launcher import free_port
+from deploy.security import (
     PROTECTED_STREAMS,
     SERVICE_NAMES,
     access_control,
@@ -35,8 +38,6 @@ from common.security import (
     secure_bus_config,
     write_config,
 )
-from common.topics import Topics
-from experiments.launcher import free_port
 
 ROBOT = "sec0"
 T = Topics(ROBOT)
@@ -64,7 +65,7 @@ def session(dep, endpoint: str, name: str) -> ZenohBus:
 
 
 def cmd(tick: int) -> bytes:
-    return msg.encode(msg.ServoCommand(tick, 0, [1.0] * 6))
+    return msg.encode(msg.ServoCommand(tick, 0, goal_rad=[1.0] * 6))
 
 
 def test_certificates_are_signed_by_the_ca_with_the_service_names(deployment):
@@ -102,7 +103,8 @@ def test_only_the_controller_gets_a_command_to_the_servos(deployment):
             session(dep, endpoint, "viz") as viz:
         commands = sim.queue(T.servo_command, 1000)
         marker = sim.queue(T.controller_state, 1000)
-        state = msg.encode(msg.ControllerState(0, 0, [0.0] * 6, [0.0] * 6, [0.0] * 6, "fresh"))
+        state = msg.encode(msg.ControllerState(0, 0, reference=[0.0] * 6, error=[0.0] * 6, predicted_pose=[0.0] * 6,
+                                               mode="fresh"))
         pubs = {name: (bus.publisher(T.servo_command), bus.publisher(T.controller_state))
                 for name, bus in (("controller", ctl), ("viz", viz))}
         # routes settle: wait until a marker from each sender has come through
@@ -147,7 +149,7 @@ def test_only_the_sim_and_servos_publish_applied_goals(deployment):
             else:
                 raise AssertionError(f"{n}'s pose never arrived")
         marker.drain()
-        goal = msg.encode(msg.ServoApplied(7, 0, [2.0] * 6))
+        goal = msg.encode(msg.ServoApplied(7, 0, goal_rad=[2.0] * 6))
         pubs["controller"][0].put(goal)
         pubs["sim"][0].put(goal)
         for n in pubs:
@@ -190,7 +192,8 @@ def test_a_known_ca_but_unknown_name_may_do_nothing(deployment):
         marker = sim.queue(T.controller_state, 1000)
         poses = sim.queue(T.pose, 1000)
         overheard = s.queue(T.controller_state, 1000)
-        state = msg.encode(msg.ControllerState(0, 0, [0.0] * 6, [0.0] * 6, [0.0] * 6, "fresh"))
+        state = msg.encode(msg.ControllerState(0, 0, reference=[0.0] * 6, error=[0.0] * 6, predicted_pose=[0.0] * 6,
+                                               mode="fresh"))
         pose_pub, open_pub = s.publisher(T.pose), ctl.publisher(T.controller_state)
         received = 0
         for _ in range(2000):
@@ -257,8 +260,8 @@ def test_a_secured_stack_runs_in_subprocesses_and_ignores_an_intruder(tmp_path):
     """sim + predictor + controller as processes over TLS through the secured router, lockstep, 2 s; a
     'viz' session floods servos/command meanwhile. Every applied goal must be the controller's command
     of that tick (the intruder's goal, the lower limit everywhere, never gets through)."""
-    from experiments.config import load_experiment_config
-    from experiments.launcher import Stack, wait_port
+    from core.run.config import load_run_config
+    from deploy.launcher import Stack, wait_port
 
     robot = "secstack"
     topics = Topics(robot)
@@ -270,7 +273,7 @@ def test_a_secured_stack_runs_in_subprocesses_and_ignores_an_intruder(tmp_path):
     try:
         router_file = str(dep.config_files["router"])
         stack.start("router", ["router", "--listen", endpoint, "--zenoh-config", router_file],
-                    module="common.security")
+                    module="deploy.security")
         assert wait_port(port, 20.0)
         common = ["--robot", robot, "--lockstep"]
         for name, args in (("sim", ["sim", *common, "--duration", str(n_ticks * 0.02)]),
@@ -287,15 +290,15 @@ def test_a_secured_stack_runs_in_subprocesses_and_ignores_an_intruder(tmp_path):
                 assert time.monotonic() < deadline
             start = bus.publisher(topics.run_control)
             evil = intruder.publisher(topics.servo_command, express=True)
-            arm = load_experiment_config([], []).arm
+            arm = load_run_config([], []).arm
             lower, upper = arm.servo_lower_rad, arm.servo_upper_rad
             status: dict = {}
             deadline = time.monotonic() + 60
             while not status.get("done"):
                 assert time.monotonic() < deadline, status
-                start.put(msg.encode(msg.RunControl(0, time.time_ns(), "start", "sec")))
+                start.put(msg.encode(msg.RunControl(0, time.time_ns(), command="start", run_id="sec")))
                 for k in range(status.get("tick", 0), status.get("tick", 0) + 5):
-                    evil.put(msg.encode(msg.ServoCommand(k, 0, [lower] * 6)))
+                    evil.put(msg.encode(msg.ServoCommand(k, 0, goal_rad=[lower] * 6)))
                 raw = bus.get(topics.config("sim"), timeout_s=2.0)
                 status = json.loads(raw) if raw else {}
             ctl = json.loads(bus.get(topics.config("controller"), timeout_s=2.0))

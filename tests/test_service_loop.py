@@ -14,7 +14,8 @@ import threading
 import time
 from typing import Any
 
-from common.bus import BusConfig, MemoryBus, ZenohBus
+from common.bus import BusConfig, MemoryBus
+from common.bus.zenoh_bus import ZenohBus
 from common.service import MAX_ARRIVAL_PASSES, ArrivalPasses, serve, stop_signals
 from common.topics import Topics
 

@@ -10,9 +10,9 @@ import pytest
 from common import messages as msg
 from common.bus import MemoryBus, MemoryHub
 from common.topics import Topics
+from core.run.config import load_run_config, with_run
 from experiments.bus_trace import trace_from_messages
 from experiments.closed_loop import run_experiment
-from experiments.config import load_experiment_config
 from services.controller.service import ControllerService
 from services.predictor.service import PredictorService
 from services.sim.service import SimService
@@ -25,13 +25,12 @@ def run_on_memory_bus(config, method: str, gain: str, seed: int):
     hub = MemoryHub()
     spy = MemoryBus(hub)
     everything = spy.queue(topics.all(), 100_000)
-    n_ticks = int(round(config.protocol.duration_s / config.arm.dt_s))
-    services = [SimService(MemoryBus(hub), config, seed=seed, lockstep=True, n_ticks=n_ticks, topics=topics),
-                ControllerService(MemoryBus(hub), config, gain=gain, use_predictor=method != "baseline",
-                                  lockstep=True, topics=topics)]
+    config = with_run(config, method=method, gain=gain)
+    services = [SimService(MemoryBus(hub), config, seed=seed, lockstep=True, topics=topics),
+                ControllerService(MemoryBus(hub), config, lockstep=True, topics=topics)]
     if method != "baseline":
-        services.append(PredictorService(MemoryBus(hub), config, method=method, lockstep=True, topics=topics))
-    spy.publisher(topics.run_control).put(msg.encode(msg.RunControl(0, 0, "start", "test")))
+        services.append(PredictorService(MemoryBus(hub), config, lockstep=True, topics=topics))
+    spy.publisher(topics.run_control).put(msg.encode(msg.RunControl(0, 0, command="start", run_id="test")))
     sim = services[0]
     deadline = time.monotonic() + 60
     while not sim.done:
@@ -47,7 +46,7 @@ def run_on_memory_bus(config, method: str, gain: str, seed: int):
 
 @pytest.mark.parametrize("method", ["baseline", "ldn3"])
 def test_lockstep_services_equal_the_in_process_loop(method):
-    config = load_experiment_config([], [f"protocol.duration_s={DURATION_S}"])
+    config = load_run_config([], [f"protocol.duration_s={DURATION_S}"])
     ref = run_experiment(config, method=method, gain="high", seed=3).trace
     got, services = run_on_memory_bus(config, method, "high", 3)
     assert len(got) == len(ref)
@@ -63,15 +62,15 @@ def test_controller_falls_back_when_the_predictor_is_silent():
     """No predictor answers: after the wait each tick is commanded with mode 'none' (the baseline law)."""
     import services.controller.service as cs
 
-    config = load_experiment_config([], ["protocol.duration_s=0.2"])
+    config = with_run(load_run_config([], ["protocol.duration_s=0.2"]), method="ldn3", gain="low")
     topics = Topics("t1")
     hub = MemoryHub()
     spy = MemoryBus(hub)
     states = spy.queue(topics.controller_state, 1000)
-    n_ticks = 10
-    sim = SimService(MemoryBus(hub), config, seed=0, lockstep=True, n_ticks=n_ticks, topics=topics)
-    ctl = ControllerService(MemoryBus(hub), config, gain="low", use_predictor=True, lockstep=False, topics=topics)
-    spy.publisher(topics.run_control).put(msg.encode(msg.RunControl(0, 0, "start", "t")))
+    n_ticks = config.n_ticks
+    sim = SimService(MemoryBus(hub), config, seed=0, lockstep=True, topics=topics)
+    ctl = ControllerService(MemoryBus(hub), config, lockstep=False, topics=topics)
+    spy.publisher(topics.run_control).put(msg.encode(msg.RunControl(0, 0, command="start", run_id="t")))
     sim.lockstep = True
     deadline = time.monotonic() + 10
     while not sim.done and time.monotonic() < deadline:
@@ -91,9 +90,9 @@ def test_trace_leaves_out_the_ticks_after_the_run():
     items = []
     for k in range(6):
         items.append((topics.pose, msg.encode(msg.Pose.from_vector(k, 0, x + k * 1e-3))))
-        items.append((topics.servo_command, msg.encode(msg.ServoCommand(k, 0, np.full(6, 3.0)))))
+        items.append((topics.servo_command, msg.encode(msg.ServoCommand(k, 0, goal_rad=np.full(6, 3.0)))))
         items.append((topics.controller_state, msg.encode(
-            msg.ControllerState(k, 0, x, np.zeros(6), x, "baseline"))))
+            msg.ControllerState(k, 0, reference=x, error=np.zeros(6), predicted_pose=x, mode="baseline"))))
     meta = {"method": "baseline", "gain": "low", "seed": 0, "transient_end_s": 22.3}
     kwargs = dict(topics=topics, meta=meta, delay_ticks=2, dt_s=0.02, allow_gaps=True)
     assert len(trace_from_messages(items, **kwargs)) == 6

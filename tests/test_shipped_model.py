@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.config import CONFIG_DIR
+from core.run.config import CONFIG_DIR
 from experiments.identification import MODEL_RECIPE_OVERRIDES
 
 REGENERATE = ["identify", *(a for o in MODEL_RECIPE_OVERRIDES for a in ("--set", o))]

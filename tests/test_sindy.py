@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError, InputError
-from services.controller.sindy import SCHEMA_VERSION, SindyModel, feature_names, n_library_terms
+from core.control.sindy import SCHEMA_VERSION, SindyModel, feature_names, n_library_terms
 
 RNG = np.random.default_rng(2024)
 

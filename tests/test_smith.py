@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from common.errors import InputError
-from services.predictor.features import FeatureParams
-from services.predictor.smith import LearnedSmithPredictor, PredictorParams
+from core.predict.features import FeatureParams
+from core.predict.smith import LearnedSmithPredictor, PredictorParams
 
 D = 7
 

@@ -1,6 +1,6 @@
 """Soak: ``softsmith up`` for 10 minutes of real time (router, sim, predictor, controller, recorder, viz).
 
-The stack runs with the launcher's transport settings (``experiments.launcher.stack_zenoh_config``: 16
+The stack runs with the launcher's transport settings (``deploy.launcher.stack_zenoh_config``: 16
 transmission batches per priority instead of Zenoh's 2), and the viewer without the RRD footer whose
 chunk manifest grew it by ~8 MB/min (``services.viz.service``).
 
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.launcher import message_counts
+from deploy.launcher import message_counts
 
 DURATION_S = float(os.environ.get("SOFTSMITH_SOAK_S", "600"))
 WARM_S = min(60.0, DURATION_S / 3)  # RSS baseline: this far into the run

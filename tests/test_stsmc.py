@@ -12,7 +12,7 @@ from scipy.optimize import brentq
 
 from common.config import build
 from common.errors import ConfigError, InputError
-from services.controller.stsmc import STSMCParams, SuperTwisting
+from core.control.stsmc import STSMCParams, SuperTwisting
 
 DT = 0.02
 D_AMP = 0.05  # m/s; d = D_AMP sin(t), |d| <= 0.05, |d_dot| <= 0.05

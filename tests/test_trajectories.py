@@ -9,8 +9,8 @@ import pytest
 
 from common.config import build
 from common.errors import ConfigError, InputError
-from experiments.config import load_experiment_config
-from services.controller.trajectories import TRAJECTORY_NAMES, TrajectoryParams, make_trajectory
+from core.control.trajectories import TRAJECTORY_NAMES, TrajectoryParams, make_trajectory
+from core.run.config import load_run_config
 
 CENTER = np.array([0.01, -0.02, -0.30, 0.1, -0.2, 0.05])
 
@@ -122,11 +122,11 @@ def test_constant_speed_spiral_needs_a_rate_and_a_long_enough_build_up():
         TrajectoryParams(spiral_law="constant_speed", omega_rad_s=0.01, spiral_s=20.0)
     # a bad --set fails at load, before any run
     with pytest.raises(ConfigError, match="constant-speed spiral needs"):
-        load_experiment_config((), ["trajectory.spiral_s=1.5"])
+        load_run_config((), ["trajectory.spiral_s=1.5"])
     assert TrajectoryParams(spiral_law="constant_speed", radius_m=0.0, spiral_s=1.0).radius_m == 0.0  # no spiral
     # the dataclass keeps the paper's literal law; config/default.toml ships the constant-speed reading
     assert TrajectoryParams().spiral_law == "constant_rate"
-    assert load_experiment_config().trajectory.spiral_law == "constant_speed"
+    assert load_run_config().trajectory.spiral_law == "constant_speed"
 
 
 def test_height_offset_and_before_start(waypoint_csv):

@@ -3,7 +3,7 @@
 The recording is a baseline closed-loop run of a *changed* plant (damping and bending stiffness off the
 calibrated values), so the starting settings - the config's, whatever they are - were not made for it.
 The oracle for the held-out verdict is an independent replay: the fragment the CLI wrote is loaded with
-``load_experiment_config`` and scored again with ``prequential_xy_rms_mm`` on the second half.
+``load_run_config`` and scored again with ``prequential_xy_rms_mm`` on the second half.
 """
 
 from __future__ import annotations
@@ -19,13 +19,13 @@ import numpy as np
 import pytest
 
 from common.cli import main
+from core.predict.krlst import KRLSTParams
+from core.predict.smith import NormalisationParams, PredictorParams
+from core.run.config import load_run_config
 from experiments.closed_loop import run_experiment
-from experiments.config import load_experiment_config
 from experiments.recordings import load_recording
 from experiments.tune_cli import fragment_toml, trial_table, tune_recording
 from experiments.tuning import prequential_xy_rms_mm, with_method
-from services.predictor.krlst import KRLSTParams
-from services.predictor.smith import NormalisationParams, PredictorParams
 
 PLANT = ["arm.damping_ratio=0.3", "arm.bending_stiffness_nm_per_rad=0.9"]
 # The starting settings: the code's defaults (untuned), not config/default.toml's (already tuned on another
@@ -39,7 +39,7 @@ _START_ARGS = [a for o in START for a in ("--set", o)]
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    config = load_experiment_config([], [*PLANT, "protocol.duration_s=30.0"])
+    config = load_run_config([], [*PLANT, "protocol.duration_s=30.0"])
     result = run_experiment(config, method="baseline", gain="medium", seed=3)
     return result.trace.save(tmp_path_factory.mktemp("rec") / "variant.npz")
 
@@ -57,8 +57,8 @@ def tuned(recording, tmp_path_factory):
 
 def test_tuned_settings_beat_the_start_on_the_held_out_half(recording, tuned):
     out, summary, _ = tuned
-    start_config = load_experiment_config([], START)
-    tuned_config = load_experiment_config([out])  # the fragment (complete predictor tables) is a valid --config
+    start_config = load_run_config([], START)
+    tuned_config = load_run_config([out])  # the fragment (complete predictor tables) is a valid --config
     rec = load_recording(recording, config=start_config)
     _, held_out = rec.split(0.5)
     start_mm, no_pred_mm = prequential_xy_rms_mm(held_out, with_method(start_config.predictor, "ldn3"), start_config)
@@ -81,12 +81,12 @@ def test_outputs_table_figure_and_trials(tuned):
     assert len(rows) == 25  # the start + 24 trials (none failed validation here)
     errors = [float(r["xy_rms_mm"]) for r in rows]
     assert errors[0] == summary["tuning_mm"]["start"] and min(errors) == summary["tuning_mm"]["tuned"]
-    assert {r["budget"] for r in rows} == {str(float(load_experiment_config().predictor.krlst.budget))}
+    assert {r["budget"] for r in rows} == {str(float(load_run_config().predictor.krlst.budget))}
     header = [line for line in out.read_text().splitlines() if line.startswith("#")]
     assert "variant.npz" in header[1] and "ldn3" in header[0] and "24 trials" in header[2]
 
 
-def test_fragment_round_trips_exactly_through_load_experiment_config(tmp_path):
+def test_fragment_round_trips_exactly_through_load_run_config(tmp_path):
     params = PredictorParams(
         normalisation=NormalisationParams(
             pose_scale=tuple(np.float64(v) for v in (0.1 + 0.2, 1e-7, 3.0, 0.25, 7e-3, 1 / 3)),
@@ -99,18 +99,18 @@ def test_fragment_round_trips_exactly_through_load_experiment_config(tmp_path):
     path = tmp_path / "frag.toml"
     path.write_text(fragment_toml(params, ["line one", "two\nlines"]))
     assert tomllib.loads(path.read_text()).keys() == {"predictor"}  # the header is comments only
-    loaded = load_experiment_config([path]).predictor
+    loaded = load_run_config([path]).predictor
     assert loaded.normalisation == params.normalisation
     assert loaded.krlst == params.krlst
 
 
 def test_budget_fixed_or_searched_and_the_start_from_the_config(recording, tmp_path):
-    base = load_experiment_config()
+    base = load_run_config()
     moved = replace(base.predictor.krlst, budget=40, length_scale=base.predictor.krlst.length_scale * 4.0)
     fixed = tmp_path / "fixed.toml"
     assert main(["tune", str(recording), "--trials", "3", "--budget", "40", "--set",
                  f"predictor.krlst.length_scale={moved.length_scale!r}", "--out", str(fixed)]) == 0
-    assert load_experiment_config([fixed]).predictor.krlst.budget == 40
+    assert load_run_config([fixed]).predictor.krlst.budget == 40
     with open(tmp_path / "fixed-trials.csv", newline="") as fh:
         assert {r["budget"] for r in csv.DictReader(fh)} == {"40.0"}
     # --budget and --set move the start of the search (the 'start' row), as a --config file would
@@ -125,7 +125,7 @@ def test_budget_fixed_or_searched_and_the_start_from_the_config(recording, tmp_p
 
 
 def test_progress_and_trial_table(recording):
-    config = load_experiment_config()
+    config = load_run_config()
     rec = load_recording(recording, config=config)
     seen: list[tuple[int, float]] = []
     report = tune_recording(rec, config, trials=4, seed=1, progress=lambda i, best: seen.append((i, best)))

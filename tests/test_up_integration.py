@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from core.run.config import load_run_config
 from experiments.closed_loop import run_experiment
-from experiments.config import load_experiment_config
 from experiments.trace import Trace
 
 DURATION_S = 10.0
@@ -42,7 +42,7 @@ def test_distributed_lockstep_equals_in_process(tmp_path, method):
     summary = _up(tmp_path, method, "--lockstep")
     run_dir = Path(summary["run_dir"])
     got = Trace.load(run_dir / "trace.npz")
-    config = load_experiment_config([], [f"protocol.duration_s={DURATION_S}"])
+    config = load_run_config([], [f"protocol.duration_s={DURATION_S}"])
     ref = run_experiment(config, method=method, gain="high", seed=2)
     assert len(got) == len(ref.trace) == int(DURATION_S / 0.02)
     for name in ("pose", "command_rad", "reference", "predicted_pose", "correction"):

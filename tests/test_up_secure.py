@@ -46,7 +46,7 @@ def test_secured_lockstep_run_equals_the_unsecured_one(tmp_path):
     services = {s["name"]: s for s in json.loads((run_dir / "services.json").read_text())}
     assert set(services) == {"router", "sim", "predictor", "controller", "recorder", "viz"}
     router_argv = services["router"]["argv"]
-    assert router_argv[2] == "common.security" and router_argv[router_argv.index("--listen") + 1].startswith("tls/")
+    assert router_argv[2] == "deploy.security" and router_argv[router_argv.index("--listen") + 1].startswith("tls/")
     acl = json.loads((run_dir / "certs" / "router.json5").read_text())["access_control"]
     assert acl["enabled"] and acl["default_permission"] == "deny"
     for name in services:

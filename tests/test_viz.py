@@ -23,7 +23,8 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
-from common.bus import BusConfig, MemoryBus, QueryError, ZenohBus
+from common.bus import BusConfig, MemoryBus, QueryError
+from common.bus.zenoh_bus import ZenohBus
 from common.errors import BusError, ConfigError, InputError
 from common.messages import (
     ArmShape,
@@ -144,20 +145,23 @@ def messages(run: dict[str, np.ndarray]) -> list[tuple[str, bytes]]:
     """(key, payload) in the order a live run would publish them, one tick late correction."""
     out: list[tuple[str, bytes]] = []
     late: list[tuple[str, bytes]] = []
-    out.append((TOPICS.run_control, encode(RunControl(0, 0, "start", "run-1"))))
+    out.append((TOPICS.run_control, encode(RunControl(0, 0, command="start", run_id="run-1"))))
     for k in range(len(run["pose"])):
         stamp = k * 20_000_000
         x, r = run["pose"][k], run["reference"][k]
         out.append((TOPICS.pose, encode(Pose.from_vector(k, stamp, x))))
-        corr = (TOPICS.correction, encode(Correction(k, stamp, run["correction"][k], np.full(6, 1e-6), True)))
+        correction = Correction(k, stamp, delta_pose=run["correction"][k], variance=np.full(6, 1e-6), healthy=True)
+        corr = (TOPICS.correction, encode(correction))
         (late if k == LATE_CORRECTION_TICK else out).append(corr)
         if k == LATE_CORRECTION_TICK + D + 2:
             out.extend(late)
-        out.append((TOPICS.controller_state, encode(ControllerState(k, stamp, r, x - r, x, mode_at(k)))))
-        out.append((TOPICS.servo_command, encode(ServoCommand(k, stamp, run["command"][k]))))
-        out.append((TOPICS.servo_applied, encode(ServoApplied(k, stamp, run["applied"][k]))))
-        out.append((TOPICS.arm_shape, encode(ArmShape(k, stamp, run["shapes"][k]))))
-        out.append((TOPICS.predictor_stats, encode(PredictorStats(k, stamp, k, D, 1e-4 * k, k, 0))))
+        out.append((TOPICS.controller_state, encode(ControllerState(k, stamp, reference=r, error=x - r,
+                                                                    predicted_pose=x, mode=mode_at(k)))))
+        out.append((TOPICS.servo_command, encode(ServoCommand(k, stamp, goal_rad=run["command"][k]))))
+        out.append((TOPICS.servo_applied, encode(ServoApplied(k, stamp, goal_rad=run["applied"][k]))))
+        out.append((TOPICS.arm_shape, encode(ArmShape(k, stamp, points_m=run["shapes"][k]))))
+        out.append((TOPICS.predictor_stats, encode(PredictorStats(k, stamp, dictionary_size=k, training_lag_ticks=D,
+                                                                  mean_variance=1e-4 * k, updates=k, rejected=0))))
     return out
 
 
@@ -389,7 +393,7 @@ def test_logger_rejects_bad_input_and_keeps_its_state():
     with pytest.raises(InputError, match="softsmith message"):
         logger.log("pose", np.zeros(6))
     with pytest.raises(InputError, match="carries Pose"):
-        logger.log("pose", Correction(1, 0, np.zeros(6), np.zeros(6), True))
+        logger.log("pose", Correction(1, 0, delta_pose=np.zeros(6), variance=np.zeros(6), healthy=True))
     with pytest.raises(InputError, match="unknown stream"):
         logger.log("tracker", Pose.from_vector(1, 0, np.zeros(6)))
     assert (dict(logger.logged), dict(logger._pose_m), logger._newest_tick) == before
@@ -406,7 +410,7 @@ def test_logger_restart_clears_the_pairing_buffers():
     assert len(logger._pose_m) <= 2 * 16 + 1  # pruned, bounded
     logger.log("pose", Pose.from_vector(2, 0, np.zeros(6)))  # far behind: a restarted run
     assert list(logger._pose_m) == [2]
-    logger.log("run_control", RunControl(0, 0, "start", "r2"))
+    logger.log("run_control", RunControl(0, 0, command="start", run_id="r2"))
     assert logger._pose_m == {}
 
 
@@ -741,7 +745,8 @@ def test_cli_subprocess_over_zenoh(tmp_path):
             r = np.array([0.015, 0.01, -0.4, 0.0, 0.0, 0.0])
             for k in range(5):
                 pose_pub.put(encode(Pose.from_vector(k, 0, x)))
-                state_pub.put(encode(ControllerState(k, 0, r, x - r, x, "baseline")))
+                state_pub.put(encode(ControllerState(k, 0, reference=r, error=x - r, predicted_pose=x,
+                                                     mode="baseline")))
             cfg = wait_received(bus, seen + 10)
             assert cfg["counters"]["received"] == seen + 10
             assert cfg["counters"]["logged"] == 10

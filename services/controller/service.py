@@ -37,25 +37,24 @@ import argparse
 import logging
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from common import config as cfg
 from common import messages as msg
 from common.bus import Bus
 from common.errors import ConfigError, InputError
-from common.service import (
-    CountingPublisher,
-    add_service_arguments,
-    load_with_service_sections,
-    serve_args,
-)
+from common.service import CountingPublisher, Service, add_service_arguments, serve_args
+from common.tick_join import BUFFER_TICKS, TickJoin
 from common.topics import Topics
-from experiments.config import GAIN_CHOICES, ExperimentConfig, check_choice, default_config_path
-from services.controller.controller import GAIN_FACTORS, Controller
-from services.controller.sindy import SindyModel
-from services.controller.trajectories import StreamedReference, make_trajectory
+from core.control.controller import Controller
+from core.control.sindy import SindyModel
+from core.control.trajectories import StreamedReference
+from core.run.config import RunConfig, gain_of, run_config
+from core.run.flags import add_run_flags, run_overrides
+from core.run.parts import initial_command_rad, load_model, make_controller
 
 log = logging.getLogger("softsmith.controller")
 
@@ -63,7 +62,6 @@ CORRECTION_WAIT_S = 0.008
 LOCKSTEP_WAIT_S = 2.0
 STALE_TICKS = 3
 MODES = ("fresh", "stale", "none", "unhealthy", "uncertain", "baseline")
-_BUFFER_TICKS = 64  # corrections and pending poses kept (bounded memory)
 
 
 @dataclass(frozen=True)
@@ -90,48 +88,37 @@ class ControllerServiceParams:
     tracker_timeout_s: float = 0.1
 
     def __post_init__(self) -> None:
-        for name in ("correction_wait_s", "max_position_std_m", "max_rotation_std_rad", "tracker_timeout_s"):
-            value = getattr(self, name)
-            if not (value > 0 and math.isfinite(value)):
-                raise ConfigError(f"controller_service.{name} must be positive and finite, got {value!r}")
-        n = self.stale_ticks
-        if isinstance(n, bool) or not isinstance(n, int) or not n >= 0:
-            raise ConfigError(f"controller_service.stale_ticks must be an integer >= 0, got {n!r}")
-        if not self.stale_ticks < _BUFFER_TICKS // 2:
-            raise ConfigError(f"controller_service.stale_ticks must be < {_BUFFER_TICKS // 2}")
+        cfg.check_positive("controller_service", self,
+                           ("correction_wait_s", "max_position_std_m", "max_rotation_std_rad", "tracker_timeout_s"))
+        cfg.check_count("controller_service", self, ("stale_ticks",), minimum=0)
+        if not self.stale_ticks < BUFFER_TICKS // 2:
+            raise ConfigError(f"controller_service.stale_ticks must be < {BUFFER_TICKS // 2}")
 
 
-class ControllerService:
+class ControllerService(Service):
     name = "controller"
-    poll_on_arrival = True  # passes run on Zenoh's receive thread (common.service, "Passes on arrival")
+    poll_on_arrival = True  # passes run on Zenoh's receive thread (docs/architecture.md, "Concurrency")
 
     def __init__(
         self,
         bus: Bus,
-        config: ExperimentConfig,
+        config: RunConfig,
         *,
-        gain: str,
-        use_predictor: bool,
         lockstep: bool,
         topics: Topics,
         external_reference: bool = False,
         model: SindyModel | None = None,
         params: ControllerServiceParams | None = None,
     ) -> None:
-        check_choice("gain", gain, GAIN_CHOICES)
         self.config = config
         self.service_params = params if params is not None else ControllerServiceParams()
-        self.gain = gain
+        self.gain = gain_of(config)
         self.lockstep = lockstep
-        self.use_predictor = use_predictor
+        self.use_predictor = config.predictor.enabled
         self.external_reference = external_reference
-        self.finished = False
         self.dt_s = config.arm.dt_s
-        self.model = model or SindyModel.load(config.model.resolved())
-        self.params = replace(config.controller, gain_factor_k1=GAIN_FACTORS[gain])
-        self.u_init = np.full(6, config.arm.initial_command_rad)
-        self.lower = np.full(6, config.arm.servo_lower_rad)
-        self.upper = np.full(6, config.arm.servo_upper_rad)
+        self.model = model or load_model(config)
+        self.u_init = initial_command_rad(config)
         self.controller: Controller | None = None  # built on the first pose (the trajectory is centred on it)
         self.reference: StreamedReference | None = None
         self.decode = msg.DecodeCounter()
@@ -141,7 +128,7 @@ class ControllerService:
         # and is taken in the pass the correction wakes (one pass per tick instead of two, on a chain
         # where the two cores are the limit). In real time the pose must wake the loop: its arrival
         # starts the bounded wait for the correction.
-        self._poses = bus.queue(topics.pose, 4096, wake=not (lockstep and use_predictor))
+        self._poses = bus.queue(topics.pose, 4096, wake=not (lockstep and self.use_predictor))
         self._corrections = bus.queue(topics.correction, 4096)
         self._references = bus.queue(topics.reference, 256)
         self._applied = bus.latest(topics.servo_applied, wake=False)  # read on resume only: wakes nothing
@@ -149,13 +136,10 @@ class ControllerService:
         self.run_over = False  # after the sim's RunControl("stop") silence is expected, not a fault
         self._command_pub = CountingPublisher(bus.publisher(topics.servo_command, express=True))
         self._state_pub = CountingPublisher(bus.publisher(topics.controller_state))
-        if use_predictor:
+        if self.use_predictor:
             bus.wait_alive([self._predictor_alive_key], 0.0)  # declares the liveliness watch now
-        self._by_tick: dict[int, msg.Correction] = {}
-        self._pending: list[msg.Pose] = []
-        self._pending_since_s = 0.0
-        self._last_tick = -1
-        self._last_command: bytes | None = None
+        # poses of tick k joined with the corrections of tick k; in real time only the newest pose counts
+        self.join: TickJoin[msg.Correction] = TickJoin(newest_only=not lockstep)
         self._last_state: msg.ControllerState | None = None
         self._applied_goal: np.ndarray | None = None
         self._last_pose_s: float | None = None
@@ -172,11 +156,8 @@ class ControllerService:
         for _key, payload in self._corrections.drain():
             m = self.decode.decode(payload, msg.Correction)
             if m is not None:
-                self._by_tick[m.tick] = m
+                self.join.add_partner(m.tick, m)
                 busy = True
-        if len(self._by_tick) > _BUFFER_TICKS:  # bounded memory: keep the newest half
-            for t in sorted(self._by_tick)[: -_BUFFER_TICKS // 2]:
-                del self._by_tick[t]
         for _key, payload in self._references.drain():
             m = self.decode.decode(payload, msg.Reference)
             if m is not None and self.reference is not None:
@@ -198,28 +179,15 @@ class ControllerService:
             if not m.valid:
                 self.invalid_poses += 1  # flagged by the tracker: not a pose to act on
                 continue
-            if m.tick <= self._last_tick:
-                if m.tick == self._last_tick and self._last_command is not None:
-                    self._command_pub.put(self._last_command)  # a re-sent pose: command again
-                continue
-            self._last_pose_s = now_s
-            if self.tracker_stale:
-                self._tracker_back(m.tick)
-            if not self._pending:
-                self._pending_since_s = now_s
-            self._pending.append(m)
-        if not self.lockstep and len(self._pending) > 1:
-            self._pending = self._pending[-1:]  # real time: act on the newest pose only
-        elif len(self._pending) > _BUFFER_TICKS:
-            self._pending = self._pending[-_BUFFER_TICKS:]
-        while self._pending:
-            pose = self._pending[0]
-            choice = self._correction_for(pose.tick, now_s)
-            if choice is None:
-                break
-            self._pending.pop(0)
-            self._pending_since_s = now_s
-            self._command(pose, *choice)
+            offered = self.join.offer(m, now_s)
+            if offered == "resent":
+                self._command_pub.put(self.join.last_answer)  # a re-sent pose: command again
+            elif offered == "new":
+                self._last_pose_s = now_s
+                if self.tracker_stale:
+                    self._tracker_back(m.tick)
+        for pose, (mode, correction) in self.join.ready(now_s, self._correction_for):
+            self._command(pose, mode, correction)
             busy = True
         if not self.lockstep:
             self._watch_tracker(now_s)
@@ -227,23 +195,24 @@ class ControllerService:
 
     # -- the correction of tick k and the fallbacks
 
-    def _correction_for(self, k: int, now_s: float) -> tuple[str, np.ndarray | None] | None:
-        """(mode, correction) for tick k, or None to keep waiting (see the module docstring)."""
+    def _correction_for(self, k: int, waited_s: float) -> tuple[str, np.ndarray | None] | None:
+        """(mode, correction) for tick k after the pose waited ``waited_s``, or None to keep waiting (see the
+        module docstring)."""
         if not self.use_predictor:
             return "baseline", None
-        c = self._by_tick.get(k)
+        corrections = self.join.partners
+        c = corrections.get(k)
         if c is not None:
             verdict = self._judge(c)
             return (verdict, c.delta_pose) if verdict == "fresh" else (verdict, None)
         alive = self._bus.wait_alive([self._predictor_alive_key], 0.0)
-        wait = self._correction_wait_s
         # In lockstep the wait is the only guard (services built without liveliness tokens still work).
-        if (alive or self.lockstep) and now_s - self._pending_since_s < wait:
+        if (alive or self.lockstep) and waited_s < self._correction_wait_s:
             return None
         oldest = k - self.service_params.stale_ticks
-        usable = [t for t, m in self._by_tick.items() if oldest <= t < k and self._judge(m) == "fresh"]
+        usable = [t for t, m in corrections.items() if oldest <= t < k and self._judge(m) == "fresh"]
         if usable:
-            return "stale", self._by_tick[max(usable)].delta_pose
+            return "stale", corrections[max(usable)].delta_pose
         if not alive:
             self.fallback_absent += 1
         return "none", None
@@ -274,12 +243,12 @@ class ControllerService:
             return
         self.tracker_stale = True
         self.tracker_stale_events += 1
-        self._pending.clear()
+        self.join.clear()
         log.warning("controller: no valid pose for %.3f s: tracker stale, commanding nothing", silence_s)
         if self._last_state is not None:
             s = self._last_state
-            state = msg.ControllerState(s.tick, time.time_ns(), s.reference, s.error, s.predicted_pose,
-                                        "tracker_stale")
+            state = msg.ControllerState(s.tick, time.time_ns(), reference=s.reference, error=s.error,
+                                        predicted_pose=s.predicted_pose, mode="tracker_stale")
             self._state_pub.put(msg.encode(state))
 
     def _tracker_back(self, k: int) -> None:
@@ -304,14 +273,10 @@ class ControllerService:
         if self.controller is None:
             if self.external_reference:
                 self.reference = StreamedReference(x)
-                trajectory = self.reference
-            else:
-                trajectory = make_trajectory(self.config.trajectory, x)
-            self.controller = Controller(self.model, self.params, trajectory, dt_s=self.dt_s, lower_rad=self.lower,
-                                         upper_rad=self.upper)
             # a controller (re)started mid-run takes over from the goal the servos hold
-            u0 = self._applied_goal if (k > 0 and self._applied_goal is not None) else self.u_init
-            self.controller.reset(u0, x)
+            held = self._applied_goal if k > 0 else None
+            self.controller = make_controller(self.config, x, model=self.model, held_rad=held,
+                                              reference=self.reference)
             self._resume = False
         if self._resume:
             self._resume_from_hold()
@@ -322,20 +287,21 @@ class ControllerService:
             log.warning("controller: tick %d rejected: %s", k, exc)
             return
         stamp = time.time_ns()
-        payload = msg.encode(msg.ServoCommand(k, stamp, out.command_rad))
+        payload = msg.encode(msg.ServoCommand(k, stamp, goal_rad=out.command_rad))
         self._command_pub.put(payload)
-        self._last_command = payload
-        self._last_tick = k
+        self.join.answered(k, payload)
         self.modes[mode] += 1
-        state = msg.ControllerState(k, stamp, out.reference, out.error, out.predicted_pose, mode)
+        state = msg.ControllerState(k, stamp, reference=out.reference, error=out.error,
+                                    predicted_pose=out.predicted_pose, mode=mode)
         self._state_pub.put(msg.encode(state))
         self._last_state = state
 
     def idle_wait_s(self, now_s: float) -> float:
         """Idle sleep (``common.service.serve``): to the end of the wait for a pending pose's correction,
         else to the tracker watchdog's deadline (an arriving sample wakes the loop at once)."""
-        if self._pending and self.use_predictor:
-            return self._pending_since_s + self._correction_wait_s - now_s
+        deadline_s = self.join.deadline_s(self._correction_wait_s)
+        if deadline_s is not None and self.use_predictor:
+            return deadline_s - now_s
         if self.lockstep or self._last_pose_s is None or self.tracker_stale or self.run_over:
             return math.inf
         return self._last_pose_s + self.service_params.tracker_timeout_s - now_s
@@ -346,7 +312,7 @@ class ControllerService:
             "gain": self.gain,
             "lockstep": self.lockstep,
             "use_predictor": self.use_predictor,
-            "last_tick": self._last_tick,
+            "last_tick": self.join.last_tick,
             "modes": dict(self.modes),
             "fallback_absent": self.fallback_absent,
             "tracker": "stale" if self.tracker_stale else "ok",
@@ -357,28 +323,20 @@ class ControllerService:
             "published": {p.key: p.count for p in (self._command_pub, self._state_pub)},
         }
 
-    def close(self) -> None:
-        pass
-
-
 def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
-    parser.add_argument("--gain", default="medium", help=f"one of {', '.join(GAIN_CHOICES)}")
-    parser.add_argument("--baseline", action="store_true", help="no predictor: act on the measured pose")
+    add_run_flags(parser, ("method", "gain"))
     parser.add_argument("--external-reference", action="store_true",
                         help="follow the controller/reference stream instead of the configured trajectory")
 
 
 def controller(args: argparse.Namespace) -> int:
-    config, own = load_with_service_sections(
-        ExperimentConfig, args.config, args.overrides, {"controller_service": ControllerServiceParams},
-        defaults=[default_config_path()],
-    )
+    tables = cfg.read_tables(args.config, run_overrides(args))
+    config = run_config(tables)
+    params = cfg.build_table(tables, "controller_service", ControllerServiceParams)
     topics = Topics(args.robot)
     return serve_args(
         args,
-        lambda bus: ControllerService(bus, config, gain=args.gain, use_predictor=not args.baseline,
-                                      lockstep=args.lockstep, topics=topics,
-                                      external_reference=args.external_reference,
-                                      params=own["controller_service"]),
+        lambda bus: ControllerService(bus, config, lockstep=args.lockstep, topics=topics,
+                                      external_reference=args.external_reference, params=params),
     )

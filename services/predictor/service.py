@@ -38,25 +38,23 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common import config as cfg
 from common import messages as msg
 from common.bus import Bus
 from common.errors import ConfigError, InputError, RecordingError
-from common.service import (
-    CountingPublisher,
-    add_service_arguments,
-    load_with_service_sections,
-    serve_args,
-)
+from common.service import CountingPublisher, Service, add_service_arguments, serve_args
+from common.tick_join import TickJoin
 from common.topics import Topics
-from experiments.config import ExperimentConfig, default_config_path
-from services.controller.observer import VelocityObserver
-from services.predictor.smith import LearnedSmithPredictor, Prediction, TrainingPair
+from core.predict.smith import Prediction, TrainingPair
+from core.run.config import RunConfig, run_config
+from core.run.flags import add_run_flags, run_overrides
+from core.run.parts import initial_command_rad, make_observer, make_predictor, warm_up_predictor
 from services.predictor.snapshot import capture, resume_from, save_snapshot
 
 log = logging.getLogger("softsmith.predictor")
@@ -64,7 +62,6 @@ log = logging.getLogger("softsmith.predictor")
 STATS_EVERY = 25
 APPLIED_WAIT_S = 2.0  # lockstep: how long to wait for u_{k-1} before using the newest one
 APPLIED_POLL_S = 0.0002  # lockstep: how often a pose waiting for u_{k-1} looks again
-_BUFFER_TICKS = 64
 
 
 @dataclass(frozen=True)
@@ -82,53 +79,35 @@ class PredictorServiceParams:
     max_queued_pairs: int = 256
 
     def __post_init__(self) -> None:
-        for name in ("max_abs_normalised", "snapshot_every_s"):
-            value = getattr(self, name)
-            if not (value > 0 and math.isfinite(value)):
-                raise ConfigError(f"predictor_service.{name} must be positive and finite, got {value!r}")
-        n = self.max_queued_pairs
-        if isinstance(n, bool) or not isinstance(n, int) or not n >= 1:
-            raise ConfigError(f"predictor_service.max_queued_pairs must be an integer >= 1, got {n!r}")
+        cfg.check_positive("predictor_service", self, ("max_abs_normalised", "snapshot_every_s"))
+        cfg.check_count("predictor_service", self, ("max_queued_pairs",))
 
 
-def _warm_up(params, config: ExperimentConfig) -> None:
-    """Run a throwaway predictor for a few ticks so the compiled KRLST kernels are loaded before the
-    service declares itself alive (the first real tick must not pay for it)."""
-    scratch = LearnedSmithPredictor(params, n_servos=6, delay_ticks=config.arm.delay_ticks, dt_s=config.arm.dt_s)
-    rng = np.random.default_rng(0)
-    for k in range(3 * config.arm.delay_ticks):
-        scratch.step(k, rng.normal(size=6) * 1e-3, rng.normal(size=6) * 1e-3, rng.normal(size=6) * 1e-2)
-
-
-class PredictorService:
+class PredictorService(Service):
     name = "predictor"
-    poll_on_arrival = True  # passes run on Zenoh's receive thread (common.service, "Passes on arrival")
+    poll_on_arrival = True  # passes run on Zenoh's receive thread (docs/architecture.md, "Concurrency")
 
     def __init__(
         self,
         bus: Bus,
-        config: ExperimentConfig,
+        config: RunConfig,
         *,
-        method: str,
         lockstep: bool,
         topics: Topics,
         params: PredictorServiceParams | None = None,
         snapshot_path: str | Path | None = None,
     ) -> None:
+        predictor = make_predictor(config)
+        if predictor is None:
+            raise ConfigError("the predictor service needs a learned method: predictor.enabled is false "
+                              "(--method baseline runs without a predictor)")
+        self.predictor = predictor
         self.lockstep = lockstep
-        self.finished = False
         self.service_params = params if params is not None else PredictorServiceParams()
-        predictor_params = config.predictor
-        if predictor_params.features.method != method:
-            features = replace(predictor_params.features, method=method)
-            predictor_params = replace(predictor_params, features=features)
-        self.method = method
+        self.method = config.predictor.features.method
         self.dt_s = config.arm.dt_s
-        self.predictor = LearnedSmithPredictor(predictor_params, n_servos=6,
-                                               delay_ticks=config.arm.delay_ticks, dt_s=self.dt_s)
-        self.u_init = np.full(6, config.arm.initial_command_rad)
-        _warm_up(predictor_params, config)
-        self.predictor.reset(self.u_init)
+        self.u_init = initial_command_rad(config)
+        warm_up_predictor(config)
         self.snapshot_path = Path(snapshot_path) if snapshot_path else None
         self.snapshot_loaded: dict[str, Any] | None = None
         self.snapshot_error = ""
@@ -138,7 +117,7 @@ class PredictorService:
         self._last_snapshot_s = time.monotonic()
         if self.snapshot_path is not None and self.snapshot_path.exists():
             self._resume()
-        self.observer = VelocityObserver(config.observer, self.dt_s)
+        self.observer = make_observer(config)
         self._observer_ready = False
         self._lock = threading.Lock()
         self._pairs: queue.Queue[TrainingPair | None] = queue.Queue(
@@ -150,11 +129,8 @@ class PredictorService:
         self._applied = bus.queue(topics.servo_applied, 4096, wake=False)
         self._correction_pub = CountingPublisher(bus.publisher(topics.correction, express=True))
         self._stats_pub = CountingPublisher(bus.publisher(topics.predictor_stats))
-        self._applied_by_tick: dict[int, np.ndarray] = {}
-        self._pending: list[msg.Pose] = []
-        self._pending_since_s = 0.0
-        self._last_tick = -1
-        self._last_answer: bytes | None = None
+        # poses of tick k joined with the applied command of tick k-1
+        self.join: TickJoin[np.ndarray] = TickJoin()
         self.last_trained_tick = -1
         self.answered = 0
         self.applied_late = 0
@@ -184,47 +160,33 @@ class PredictorService:
         for _key, payload in self._applied.drain():
             m = self.decode.decode(payload, msg.ServoApplied)
             if m is not None:
-                self._applied_by_tick[m.tick] = m.goal_rad
+                self.join.add_partner(m.tick, m.goal_rad)
                 busy = True
-        if len(self._applied_by_tick) > _BUFFER_TICKS:  # bounded memory: keep the newest
-            for t in sorted(self._applied_by_tick)[: -_BUFFER_TICKS // 2]:
-                del self._applied_by_tick[t]
         for _key, payload in self._poses.drain():
             m = self.decode.decode(payload, msg.Pose)
             if m is None:
                 continue
             busy = True
-            if m.tick <= self._last_tick:
-                if m.tick == self._last_tick and self._last_answer is not None:
-                    self._correction_pub.put(self._last_answer)  # a re-sent pose: answer again
-                continue
-            if not self._pending:
-                self._pending_since_s = now_s
-            self._pending.append(m)
-        if len(self._pending) > _BUFFER_TICKS:  # only if u_{k-1} never comes: answer the newest
-            self._pending = self._pending[-_BUFFER_TICKS:]
-        while self._pending:
-            pose = self._pending[0]
-            u_prev = self._applied_for(pose.tick, now_s)
-            if u_prev is None:
-                break  # lockstep: wait for u_{k-1}
-            self._pending.pop(0)
-            self._pending_since_s = now_s
+            if self.join.offer(m, now_s) == "resent":
+                self._correction_pub.put(self.join.last_answer)  # a re-sent pose: answer again
+        for pose, u_prev in self.join.ready(now_s, self._applied_for):
             self._answer(pose, u_prev)
             busy = True
         return busy
 
-    def _applied_for(self, k: int, now_s: float) -> np.ndarray | None:
+    def _applied_for(self, k: int, waited_s: float) -> np.ndarray | None:
+        """u_{k-1} for the pose of tick k; in lockstep None (wait) until it is in or the wait ran out."""
         if k == 0:
             return self.u_init
-        u = self._applied_by_tick.get(k - 1)
+        applied = self.join.partners
+        u = applied.get(k - 1)
         if u is not None:
             return u
-        if self.lockstep and now_s - self._pending_since_s < APPLIED_WAIT_S:
+        if self.lockstep and waited_s < APPLIED_WAIT_S:
             return None
         self.applied_late += 1
-        older = [t for t in self._applied_by_tick if t < k]
-        return self._applied_by_tick[max(older)] if older else self.u_init
+        older = [t for t in applied if t < k]
+        return applied[max(older)] if older else self.u_init
 
     def _answer(self, pose: msg.Pose, u_prev: np.ndarray) -> None:
         k = pose.tick
@@ -248,10 +210,10 @@ class PredictorService:
         if not healthy:
             self.unhealthy += 1
             pred = Prediction(k, np.zeros(6), np.full(6, 1.0), trained=False)
-        payload = msg.encode(msg.Correction(k, time.time_ns(), pred.correction, pred.variance, healthy))
+        payload = msg.encode(msg.Correction(k, time.time_ns(), delta_pose=pred.correction, variance=pred.variance,
+                                            healthy=healthy))
         self._correction_pub.put(payload)
-        self._last_answer = payload
-        self._last_tick = k
+        self.join.answered(k, payload)
         self.answered += 1
         if pair is not None:
             if self.lockstep:
@@ -327,8 +289,9 @@ class PredictorService:
     def _publish_stats(self, k: int, pred: Prediction) -> None:
         lag = k - self.last_trained_tick if self.last_trained_tick >= 0 else 0
         stats = msg.PredictorStats(
-            k, time.time_ns(), self.predictor.model.dictionary_size, max(lag, 0),
-            float(np.mean(pred.variance)), self.predictor.updates, self.rejected_inputs, self.relearns,
+            k, time.time_ns(), dictionary_size=self.predictor.model.dictionary_size,
+            training_lag_ticks=max(lag, 0), mean_variance=float(np.mean(pred.variance)),
+            updates=self.predictor.updates, rejected=self.rejected_inputs, relearns=self.relearns,
         )
         self._stats_pub.put(msg.encode(stats))
 
@@ -336,8 +299,9 @@ class PredictorService:
         """Idle sleep (``common.service.serve``): in lockstep, a pending pose polls for u_{k-1} (which
         wakes nothing) until the end of its wait; otherwise until something arrives (the worker thread
         trains on its own)."""
-        if self._pending and self.lockstep:
-            return min(APPLIED_POLL_S, self._pending_since_s + APPLIED_WAIT_S - now_s)
+        deadline_s = self.join.deadline_s(APPLIED_WAIT_S)
+        if deadline_s is not None and self.lockstep:
+            return min(APPLIED_POLL_S, deadline_s - now_s)
         return math.inf
 
     def status(self) -> dict[str, Any]:
@@ -346,7 +310,7 @@ class PredictorService:
             "method": self.method,
             "lockstep": self.lockstep,
             "answered": self.answered,
-            "last_tick": self._last_tick,
+            "last_tick": self.join.last_tick,
             "last_trained_tick": self.last_trained_tick,
             "dictionary_size": self.predictor.model.dictionary_size,
             "applied_late": self.applied_late,
@@ -375,20 +339,22 @@ class PredictorService:
 
 def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
-    parser.add_argument("--method", default="ldn3", help="ldn3, hist3 or hist7")
+    add_run_flags(parser, ("method",))
     parser.add_argument("--snapshot", default=None, metavar="PATH",
                         help="resume from this snapshot if it exists, and keep writing the learned "
                         "state to it")
 
 
 def predictor(args: argparse.Namespace) -> int:
-    config, own = load_with_service_sections(
-        ExperimentConfig, args.config, args.overrides, {"predictor_service": PredictorServiceParams},
-        defaults=[default_config_path()],
-    )
+    tables = cfg.read_tables(args.config, run_overrides(args))
+    config = run_config(tables)
+    if not config.predictor.enabled:
+        raise ConfigError("the predictor service needs a learned method (--method ldn3, hist3 or hist7); "
+                          "the config says predictor.enabled = false")
+    params = cfg.build_table(tables, "predictor_service", PredictorServiceParams)
     topics = Topics(args.robot)
     return serve_args(
         args,
-        lambda bus: PredictorService(bus, config, method=args.method, lockstep=args.lockstep, topics=topics,
-                                     params=own["predictor_service"], snapshot_path=args.snapshot),
+        lambda bus: PredictorService(bus, config, lockstep=args.lockstep, topics=topics, params=params,
+                                     snapshot_path=args.snapshot),
     )

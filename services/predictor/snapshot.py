@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError, InputError, RecordingError
-from services.predictor.smith import LearnedSmithPredictor
+from core.predict.smith import LearnedSmithPredictor
 
 SNAPSHOT_FORMAT = "softsmith-predictor-snapshot"
 SNAPSHOT_VERSION = 1

@@ -15,7 +15,7 @@ Where a message could be lost on its way here: not in the recorder's FIFO (65 53
 not drop), but in a sender's transmission queue - the publisher's, or the router's towards the recorder -
 which drops a sample (``CongestionControl.DROP``) when it has no free batch for 1 ms. ``softsmith up``
 runs every process with 16 batches per priority instead of Zenoh's 2 for that reason
-(``experiments.launcher.TX_QUEUE_BATCHES``; docs/lab-deployment.md has the measurements).
+(``deploy.launcher.TX_QUEUE_BATCHES``; docs/lab-deployment.md has the measurements).
 
 Replay publishes the messages in order on their own key expressions, paced by
 their log times divided by ``--speed`` (0 = as fast as possible).
@@ -33,7 +33,7 @@ from typing import Any
 
 from common.bus import Bus
 from common.errors import RecordingError
-from common.service import add_service_arguments, bus_config_from_args, serve_args, stop_signals
+from common.service import Service, add_service_arguments, bus_config_from_args, serve_args, stop_signals
 from common.topics import Topics
 from services.recorder.mcap_io import McapRecorder, read_mcap
 
@@ -43,13 +43,12 @@ log = logging.getLogger("softsmith.recorder")
 DRAIN_PERIOD_S = 0.005
 
 
-class RecorderService:
+class RecorderService(Service):
     name = "recorder"
 
     def __init__(self, bus: Bus, path: str | Path, *, topics: Topics) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.finished = False
         self._writer = McapRecorder(self.path)
         self._queue = bus.queue(topics.all(), 65536, wake=False)
         self.per_key: Counter[str] = Counter()

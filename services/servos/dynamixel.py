@@ -3,7 +3,7 @@
 One :class:`DynamixelBus` owns one serial port (a U2D2/USB2Dynamixel, or the virtual bus of
 :mod:`services.sim.devices` on a pseudo-terminal) and the servos on it, in the order of
 ``DynamixelParams.ids``. Joint angles are rad on the joint side; :class:`ServoCalibration` maps them
-to ticks (:mod:`services.servos.protocol`).
+to ticks (:mod:`core.devices.dynamixel_protocol`).
 
 Timing: ``write_goals(u_k)`` sends one broadcast SYNC_WRITE of Goal Position (116, 4 bytes) - no reply,
 ~0.44 ms for 6 servos at 1 Mbaud. ``read_present()`` sends one SYNC_READ of Present Position (132, 4
@@ -45,77 +45,17 @@ import dynamixel_sdk as sdk
 import numpy as np
 from numpy.typing import ArrayLike
 
-from common.errors import ConfigError, DeviceError, InputError
-from services.servos import protocol as p
-from services.servos.protocol import ServoCalibration, TickMap
+from common.errors import DeviceError, InputError
+from core.devices import dynamixel_protocol as p
+from core.devices.dynamixel_protocol import DynamixelParams, ServoCalibration
 
 __all__ = ["DynamixelBus", "DynamixelParams", "ServoCalibration"]
 
 log = logging.getLogger(__name__)
 
-_SDK_BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 576000, 921600, 1000000, 1152000,
-              2000000, 2500000, 3000000, 3500000, 4000000)
-
 # Exceptions a dead serial port raises inside the SDK: SerialException is an OSError; tcflush on a
 # hung-up pty raises termios.error, which is not.
 _PORT_ERRORS = (OSError, termios.error)
-
-
-@dataclass(frozen=True)
-class DynamixelParams:
-    """Bus and servo configuration.
-
-    ``calibration`` is empty (identity mapping, limits +-pi/2 for each ID) or one entry per ID in the
-    order of ``ids``. ``return_delay_time`` is the register value (units of 2 us). ``latency_timer_ms``
-    is written to the USB adapter's sysfs latency timer when the port is a ttyUSB (0: leave it).
-    """
-
-    port: str = "/dev/ttyUSB0"
-    baud: int = 1_000_000
-    ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
-    calibration: tuple[ServoCalibration, ...] = ()
-    operating_mode: int = p.OPERATING_MODE_POSITION
-    return_delay_time: int = 0
-    retries: int = 2
-    latency_timer_ms: int = 1
-    torque_off_on_close: bool = True
-
-    def __post_init__(self) -> None:
-        if not self.port:
-            raise ConfigError("DynamixelParams.port must name a serial device")
-        if self.baud not in _SDK_BAUDS:
-            raise ConfigError(f"DynamixelParams.baud {self.baud!r} is not one the SDK supports: {_SDK_BAUDS}")
-        if len(self.ids) == 0 or len(set(self.ids)) != len(self.ids):
-            raise ConfigError(f"DynamixelParams.ids must be non-empty and unique, got {self.ids!r}")
-        for i in self.ids:
-            if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i <= p.MAX_ID:
-                raise ConfigError(f"DynamixelParams.ids: {i!r} is not an ID 0..{p.MAX_ID}")
-        if self.calibration and tuple(c.id for c in self.calibration) != tuple(self.ids):
-            raise ConfigError(
-                f"DynamixelParams.calibration IDs {[c.id for c in self.calibration]} "
-                f"must match ids {list(self.ids)}"
-            )
-        if self.operating_mode not in p.POSITION_RANGE_TICKS:
-            raise ConfigError(
-                f"DynamixelParams.operating_mode must be one of {sorted(p.POSITION_RANGE_TICKS)}, "
-                f"got {self.operating_mode!r}"
-            )
-        if not 0 <= self.return_delay_time <= 254:
-            raise ConfigError(f"DynamixelParams.return_delay_time must be 0..254, "
-                              f"got {self.return_delay_time!r}")
-        if not 0 <= self.retries <= 10:
-            raise ConfigError(f"DynamixelParams.retries must be 0..10, got {self.retries!r}")
-        if not 0 <= self.latency_timer_ms <= 255:
-            raise ConfigError(f"DynamixelParams.latency_timer_ms must be 0..255, "
-                              f"got {self.latency_timer_ms!r}")
-        self.tick_map()  # limits must fit the servo's position range
-
-    def calibrations(self) -> tuple[ServoCalibration, ...]:
-        """One calibration per ID (identity ones when ``calibration`` is empty)."""
-        return self.calibration or tuple(ServoCalibration(id=i) for i in self.ids)
-
-    def tick_map(self) -> TickMap:
-        return TickMap(self.calibrations(), p.POSITION_RANGE_TICKS[self.operating_mode])
 
 
 class _PortHandler(sdk.PortHandler):

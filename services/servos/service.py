@@ -1,7 +1,7 @@
 """``softsmith servos``: the Dynamixel servo bus on the bus - safety clamp, watchdog, applied goals, feedback.
 
 Per command ``u_k`` (``servos/command``, newest first): ``g_k = ServoSafety.step(u_k, now)`` (position clamp
-+ rate limit, :mod:`services.servos.safety`), one SYNC_WRITE of ``g_k``, and ``servos/applied`` of tick k
++ rate limit, :mod:`core.devices.safety`), one SYNC_WRITE of ``g_k``, and ``servos/applied`` of tick k
 with the goals as really sent (clipped to the calibration and quantised to ticks by the driver). The write
 happens as soon as the command arrives, so the servo service adds no tick of delay.
 
@@ -27,12 +27,10 @@ the bus is down are dropped and counted. Torque goes off on shutdown (``close``;
 
 Configuration: the ``[servos]`` table of the same TOML files every service reads (``config/default.toml``
 <- each ``--config`` <- ``--set servos.key=value``); its sub-tables ``[servos.bus]``
-(:class:`~services.servos.dynamixel.DynamixelParams`, with ``calibration`` as an array of tables) and
-``[servos.safety]`` (:class:`~services.servos.safety.SafetyParams`). The other top-level tables
-belong to the experiment config (``[arm]``, ...; validated here too) and to the other services
-(``[tracker]``, ``[controller_service]``, ...: set aside by
-:func:`common.service.load_with_service_sections`). ``config/emulated.toml`` holds the calibration the
-simulated arm uses behind its virtual bus.
+(:class:`~core.devices.dynamixel_protocol.DynamixelParams`, with ``calibration`` as an array of tables) and
+``[servos.safety]`` (:class:`~core.devices.safety.SafetyParams`), as :class:`~core.devices.tables.ServosConfig`.
+The service builds only that table (the others belong to other processes; ``softsmith up`` checks them all).
+``config/emulated.toml`` holds the calibration the simulated arm uses behind its virtual bus.
 """
 
 from __future__ import annotations
@@ -41,96 +39,27 @@ import argparse
 import logging
 import math
 import time
-from collections.abc import Iterable
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common import config as cfg
 from common import messages as msg
 from common.bus import Bus
 from common.errors import ConfigError, DeviceError
-from common.service import (
-    add_service_arguments,
-    load_with_service_sections,
-    serve_args,
-)
+from common.service import Service, add_service_arguments, serve_args
 from common.topics import Topics
-from services.servos.dynamixel import DynamixelBus, DynamixelParams
-from services.servos.safety import (
-    STATUS_CLAMPED,
-    STATUS_WATCHDOG_HOLD,
-    STATUS_WATCHDOG_SAFE,
-    SafetyParams,
-    ServoSafety,
-)
+from core.devices.safety import STATUS_CLAMPED, STATUS_WATCHDOG_HOLD, STATUS_WATCHDOG_SAFE, ServoSafety
+from core.devices.tables import ServosConfig
+from services.servos.dynamixel import DynamixelBus
 
 log = logging.getLogger("softsmith.servos")
 
-#: joint count of a ServoCommand (6 goals)
-N_SERVOS = 6
 #: commands silent for this many periods hand the goals to the watchdog
 WATCHDOG_AFTER_PERIODS = 1.5
-_LIMIT_TOLERANCE_RAD = 1e-9
 
 
-@dataclass(frozen=True)
-class ServosConfig:
-    """The ``[servos]`` table: the bus, the safety clamp and the service's timing.
-
-    ``rate_hz``: watchdog and feedback rate; ``reopen_s``: how often a lost bus is reopened;
-    ``lost_after_failures``: failed transfers without a good read in between before the bus is closed and
-    reopened. The safety limits must lie within the calibration limits of ``bus`` (the driver would clip
-    otherwise, so the clamp would not describe what is sent); the default clamp spans the default
-    calibration (identity, +-pi/2) with the safe pose at its centre.
-    """
-
-    bus: DynamixelParams = field(default_factory=DynamixelParams)
-    safety: SafetyParams = field(default_factory=lambda: SafetyParams(
-        lower_rad=(-math.pi / 2,) * N_SERVOS, upper_rad=(math.pi / 2,) * N_SERVOS,
-        safe_pose_rad=(0.0,) * N_SERVOS))
-    rate_hz: float = 50.0
-    reopen_s: float = 1.0
-    lost_after_failures: int = 3
-
-    def __post_init__(self) -> None:
-        for name in ("rate_hz", "reopen_s"):
-            value = getattr(self, name)
-            if not (value > 0 and math.isfinite(value)):
-                raise ConfigError(f"servos.{name} must be positive and finite, got {value!r}")
-        n = self.lost_after_failures
-        if isinstance(n, bool) or not isinstance(n, int) or not n >= 1:
-            raise ConfigError(f"servos.lost_after_failures must be an integer >= 1, got {n!r}")
-        if len(self.bus.ids) != N_SERVOS:
-            raise ConfigError(f"servos.bus.ids must list {N_SERVOS} servos (a ServoCommand has "
-                              f"{N_SERVOS} goals), got {list(self.bus.ids)}")
-        if len(self.safety.lower_rad) != N_SERVOS:
-            raise ConfigError(f"servos.safety limits must have {N_SERVOS} entries, "
-                              f"got {len(self.safety.lower_rad)}")
-        ticks = self.bus.tick_map()
-        lower, upper = np.array(self.safety.lower_rad), np.array(self.safety.upper_rad)
-        tol = _LIMIT_TOLERANCE_RAD
-        outside = (lower < ticks.lower_rad - tol) | (upper > ticks.upper_rad + tol)
-        if np.any(outside):
-            i = int(np.flatnonzero(outside)[0])
-            raise ConfigError(
-                f"servos.safety limits of servo {self.bus.ids[i]} [{lower[i]:.6g}, {upper[i]:.6g}] rad "
-                f"exceed its calibration limits [{ticks.lower_rad[i]:.6g}, {ticks.upper_rad[i]:.6g}] rad"
-            )
-
-
-def load_servos_config(paths: Iterable[str | Path] = (), overrides: Iterable[str] = ()) -> ServosConfig:
-    """The ``[servos]`` table of ``config/default.toml`` <- each file <- each override, as a
-    :class:`ServosConfig`; the experiment tables are validated too (a bad key anywhere fails here)."""
-    from experiments.config import ExperimentConfig, default_config_path
-
-    _config, own = load_with_service_sections(ExperimentConfig, paths, overrides, {"servos": ServosConfig},
-                                              defaults=[default_config_path()])
-    return own["servos"]
-
-
-class ServosService:
+class ServosService(Service):
     """The servo bus behind ``servos/command``; see the module docstring for the loop and the faults."""
 
     name = "servos"
@@ -140,7 +69,6 @@ class ServosService:
         self.driver = driver if driver is not None else DynamixelBus(config.bus)
         self.safety = ServoSafety(config.safety)
         self.period_s = 1.0 / config.rate_hz
-        self.finished = False
         self.decode = msg.DecodeCounter()
         self._commands = bus.queue(topics.servo_command, 256)
         self._applied_pub = bus.publisher(topics.servo_applied)
@@ -213,7 +141,7 @@ class ServosService:
                 self.counters["clamped_position"] += 1
         sent = self._write(goal, now_s)
         if sent is not None:
-            self._applied_pub.put(msg.encode(msg.ServoApplied(command.tick, time.time_ns(), sent)))
+            self._applied_pub.put(msg.encode(msg.ServoApplied(command.tick, time.time_ns(), goal_rad=sent)))
             self.counters["applied"] += 1
 
     def _tick(self, now_s: float) -> None:
@@ -236,7 +164,7 @@ class ServosService:
                 self._failed(exc, now_s)
         text = self.fault or self._watchdog_text(now_s)
         tick = max(self.last_command_tick, 0)
-        state = msg.ServoState(tick, time.time_ns(), self.present_rad, self.connected, text)
+        state = msg.ServoState(tick, time.time_ns(), present_rad=self.present_rad, torque_on=self.connected, fault=text)
         self._state_pub.put(msg.encode(state))
         self.counters["states"] += 1
 
@@ -337,6 +265,6 @@ def servos(args: argparse.Namespace) -> int:
     if args.lockstep:
         raise ConfigError("softsmith servos runs in real time only (its clock is the servo bus); "
                           "drop --lockstep")
-    config = load_servos_config(args.config, args.overrides)
+    config = cfg.load_table("servos", ServosConfig, args.config, args.overrides)
     topics = Topics(args.robot)
     return serve_args(args, lambda bus: ServosService(bus, config, topics=topics))

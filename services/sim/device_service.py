@@ -33,7 +33,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -43,13 +43,15 @@ from common import config as cfg
 from common import messages as msg
 from common.bus import Bus
 from common.errors import ConfigError
-from common.service import SERVICE_SECTIONS, serve_args
+from common.service import Service, serve_args
 from common.topics import Topics
-from experiments.config import ExperimentConfig, default_config_path
-from services.servos.dynamixel import DynamixelParams
-from services.sim.arm import Arm, warm_up_kernels
+from core.devices.aurora_protocol import AuroraParams
+from core.devices.dynamixel_protocol import DynamixelParams
+from core.devices.tables import ServosConfig, TrackerConfig
+from core.run.config import RunConfig, run_config
+from core.run.flags import run_overrides
+from core.run.parts import make_arm, warm_up_arm
 from services.sim.devices import VirtualAurora, VirtualDynamixelBus
-from services.tracker.aurora import AuroraParams
 
 log = logging.getLogger("softsmith.sim")
 
@@ -59,32 +61,17 @@ DEFAULT_HANDLE = 0x0A
 
 
 def load_device_sim_config(
-    paths: Iterable[str | Path] = (), overrides: Iterable[str] = ()
-) -> tuple[ExperimentConfig, DynamixelParams, AuroraParams]:
-    """The experiment config (every table but the device ones) and the emulated devices' parameters:
-    ``[servos.bus]`` and ``[tracker.aurora]`` of ``config/default.toml`` <- each file <- each override."""
-    files = [default_config_path()] if default_config_path().exists() else []
-    data: dict[str, Any] = {}
-    for path in [*files, *paths]:
-        data = cfg.merge(data, cfg.read_toml(path))
-    data = cfg.apply_overrides(data, overrides)
-    # the other services' tables ([sim_service] included: in pty mode the servos service keeps the
-    # watchdog) are set aside, as common.service.load_with_service_sections does
-    experiment = cfg.build(ExperimentConfig, {k: v for k, v in data.items() if k not in SERVICE_SECTIONS})
-    servos = _table(_table(data, "servos"), "bus", "servos.")
-    tracker = _table(_table(data, "tracker"), "aurora", "tracker.")
-    return (experiment, cfg.build(DynamixelParams, servos, prefix="servos.bus"),
-            cfg.build(AuroraParams, tracker, prefix="tracker.aurora"))
+    paths: list[str | Path] | tuple[str | Path, ...] = (), overrides: list[str] | tuple[str, ...] = ()
+) -> tuple[RunConfig, DynamixelParams, AuroraParams]:
+    """The run config and the emulated devices' parameters - the ``[servos.bus]`` and ``[tracker.aurora]``
+    tables of the same files the device services read - from one read of the files and overrides."""
+    tables = cfg.read_tables(paths, overrides)
+    servos = cfg.build_table(tables, "servos", ServosConfig)
+    tracker = cfg.build_table(tables, "tracker", TrackerConfig)
+    return run_config(tables), servos.bus, tracker.aurora
 
 
-def _table(data: Mapping[str, Any], name: str, prefix: str = "") -> Mapping[str, Any]:
-    value = data.get(name, {})
-    if not isinstance(value, Mapping):
-        raise ConfigError(f"{prefix}{name}: expected a table, got {value!r}")
-    return value
-
-
-class DeviceSimService:
+class DeviceSimService(Service):
     """The arm behind virtual devices; see the module docstring for the clock and the device mapping."""
 
     name = "sim"
@@ -92,24 +79,24 @@ class DeviceSimService:
     def __init__(
         self,
         bus: Bus,
-        config: ExperimentConfig,
+        config: RunConfig,
         servos: DynamixelParams,
         aurora: AuroraParams,
         *,
         seed: int,
-        n_ticks: int,
         topics: Topics,
         link_dir: str | Path | None = None,
         shape_every: int = 5,
     ) -> None:
-        if not n_ticks >= 1:
-            raise ConfigError(f"the run needs at least one tick, got n_ticks={n_ticks}")
+        if not config.n_ticks >= 1:
+            raise ConfigError(f"the run needs at least one tick, got {config.n_ticks} "
+                              f"(protocol.duration_s = {config.protocol.duration_s})")
         self.config = config
-        self.n_ticks = n_ticks
+        self.n_ticks = config.n_ticks
         self.shape_every = shape_every
         self.dt_s = config.arm.dt_s
-        warm_up_kernels(config.arm)  # the first real tick must not pay for loading them
-        self.arm = Arm(config.arm, seed=seed)
+        warm_up_arm(config)  # the first real tick must not pay for loading the compiled kernels
+        self.arm = make_arm(config, seed)
         self._lock = threading.Lock()  # the device threads read the pose and write the goals
         self.decode = msg.DecodeCounter()
         self._shape_pub = bus.publisher(topics.arm_shape)
@@ -147,7 +134,7 @@ class DeviceSimService:
         self._goal_writes_seen = 0
         self.started = False
         self.done = False
-        self.finished = False  # serves one run, then idles until stopped (like the sim on the bus)
+        # serves one run, then idles until stopped (like the sim on the bus): ``finished`` stays False
         self.run_id = ""
         self.late_commands = 0
         self._next_tick_s = 0.0
@@ -219,10 +206,10 @@ class DeviceSimService:
         self._set_present()
         stamp = time.time_ns()
         if self.k % self.shape_every == 0:
-            self._shape_pub.put(msg.encode(msg.ArmShape(self.k, stamp, self.arm.backbone_m())))
+            self._shape_pub.put(msg.encode(msg.ArmShape(self.k, stamp, points_m=self.arm.backbone_m())))
         if self.k >= self.n_ticks:
             self.done = True
-            self._run_pub.put(msg.encode(msg.RunControl(self.k - 1, stamp, "stop", self.run_id)))
+            self._run_pub.put(msg.encode(msg.RunControl(self.k - 1, stamp, command="stop", run_id=self.run_id)))
             log.info("sim: run %s done after %d ticks (%d late)", self.run_id, self.k, self.late_commands)
 
     def _servo_clipped(self) -> np.ndarray:
@@ -291,14 +278,12 @@ def sim(args: argparse.Namespace) -> int:
         return bus_sim.sim(args)
     if args.lockstep:
         raise ConfigError("--devices pty runs in real time only: the virtual devices have no lockstep clock")
-    config, servos, aurora = load_device_sim_config(args.config, args.overrides)
-    duration_s = args.duration if args.duration is not None else config.protocol.duration_s
-    n_ticks = int(round(duration_s / config.arm.dt_s))
+    config, servos, aurora = load_device_sim_config(args.config, run_overrides(args))
     topics = Topics(args.robot)
 
     def make(bus: Bus) -> DeviceSimService:
-        service = DeviceSimService(bus, config, servos, aurora, seed=args.seed, n_ticks=n_ticks,
-                                   topics=topics, link_dir=args.link_dir)
+        service = DeviceSimService(bus, config, servos, aurora, seed=args.seed, topics=topics,
+                                   link_dir=args.link_dir)
         print(json.dumps({"devices": service.paths}), flush=True)
         if args.devices_file:
             write_devices_file(args.devices_file, service.paths)

@@ -2,7 +2,7 @@
 
 Each device opens a pty pair (``os.openpty``), sets it raw, and serves the master side from one
 thread: it reads requests, answers with protocol-correct replies (CRC, byte stuffing) built by the
-codecs in :mod:`services.tracker.aurora_protocol` and :mod:`services.servos.protocol`, and ignores
+codecs in :mod:`core.devices.aurora_protocol` and :mod:`core.devices.dynamixel_protocol`, and ignores
 what a real device could not hear. The slave path (or ``link_path``, a symlink to it that stays the
 same across re-plugs) is what the real driver opens.
 
@@ -37,9 +37,9 @@ from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from common.errors import DeviceError, InputError
-from services.servos import protocol as dxl
-from services.servos.protocol import ServoCalibration, TickMap
-from services.tracker import aurora_protocol as ap
+from core.devices import aurora_protocol as ap
+from core.devices import dynamixel_protocol as dxl
+from core.devices.dynamixel_protocol import ServoCalibration, TickMap
 
 log = logging.getLogger(__name__)
 

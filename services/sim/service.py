@@ -12,7 +12,7 @@ Clocks (DESIGN.md):
 - real time: a 50 Hz tick clock. At t_{k+1} the arm steps with the newest command received; if that is
   not the command of tick k it was late or missed - counted (``late_commands``) and the older command
   is held, which is what a servo bus does. The goals pass through the same
-  :class:`~services.servos.safety.ServoSafety` as the servos service (clamp, rate limit, command
+  :class:`~core.devices.safety.ServoSafety` as the servos service (clamp, rate limit, command
   watchdog, on the wall clock): with no fresh command for ``watchdog_s`` the servos hold
   (``watchdog_hold``), after a further ``safe_after_s`` they approach the safe pose
   (``watchdog_safe``), and the first fresh command takes over again (rate-limited from where they
@@ -36,19 +36,17 @@ from typing import Any
 
 import numpy as np
 
+from common import config as cfg
 from common import messages as msg
 from common.bus import Bus
 from common.errors import ConfigError, InputError
-from common.service import (
-    CountingPublisher,
-    add_service_arguments,
-    load_with_service_sections,
-    serve_args,
-)
+from common.service import CountingPublisher, Service, add_service_arguments, serve_args
 from common.topics import Topics
-from experiments.config import ExperimentConfig, default_config_path
-from services.servos.safety import STATUS_WATCHDOG_HOLD, STATUS_WATCHDOG_SAFE, SafetyParams, ServoSafety
-from services.sim.arm import Arm, ArmParams, warm_up_kernels
+from core.devices.safety import STATUS_WATCHDOG_HOLD, STATUS_WATCHDOG_SAFE, SafetyParams, ServoSafety
+from core.plant.arm import ArmParams
+from core.run.config import RunConfig, run_config
+from core.run.flags import add_run_flags, run_overrides
+from core.run.parts import N_SERVOS, make_arm, warm_up_arm
 
 log = logging.getLogger("softsmith.sim")
 
@@ -72,16 +70,12 @@ class SimServiceParams:
     safe_approach_rad_s: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ("watchdog_s", "safe_approach_rad_s"):
-            value = getattr(self, name)
-            if not (value > 0 and math.isfinite(value)):
-                raise ConfigError(f"sim_service.{name} must be positive and finite, got {value!r}")
-        if not (self.safe_after_s >= 0 and math.isfinite(self.safe_after_s)):
-            raise ConfigError(f"sim_service.safe_after_s must be >= 0 and finite, got {self.safe_after_s!r}")
+        cfg.check_positive("sim_service", self, ("watchdog_s", "safe_approach_rad_s"))
+        cfg.check_positive("sim_service", self, ("safe_after_s",), allow_zero=True)
         if self.safe_pose_rad is not None and not math.isfinite(self.safe_pose_rad):
             raise ConfigError(f"sim_service.safe_pose_rad must be finite, got {self.safe_pose_rad!r}")
 
-    def safety_params(self, arm: ArmParams, n_servos: int = 6) -> SafetyParams:
+    def safety_params(self, arm: ArmParams, n_servos: int = N_SERVOS) -> SafetyParams:
         """The :class:`SafetyParams` of the simulated servos (limits and rate from the arm)."""
         safe = arm.initial_command_rad if self.safe_pose_rad is None else self.safe_pose_rad
         return SafetyParams(
@@ -95,18 +89,17 @@ class SimServiceParams:
         )
 
 
-class SimService:
+class SimService(Service):
     name = "sim"
-    poll_on_arrival = True  # passes run on Zenoh's receive thread (common.service, "Passes on arrival")
+    poll_on_arrival = True  # passes run on Zenoh's receive thread (docs/architecture.md, "Concurrency")
 
     def __init__(
         self,
         bus: Bus,
-        config: ExperimentConfig,
+        config: RunConfig,
         *,
         seed: int,
         lockstep: bool,
-        n_ticks: int,
         topics: Topics,
         shape_every: int = 5,
         params: SimServiceParams | None = None,
@@ -116,15 +109,15 @@ class SimService:
         self.fault_injection = fault_injection
         self.params = params if params is not None else SimServiceParams()
         self.lockstep = lockstep
-        self.n_ticks = n_ticks
+        self.n_ticks = config.n_ticks
         self.shape_every = shape_every
-        warm_up_kernels(config.arm)  # the first real tick must not pay for loading them
-        self.arm = Arm(config.arm, seed=seed)
+        warm_up_arm(config)  # the first real tick must not pay for loading the compiled kernels
+        self.arm = make_arm(config, seed)
         self.dt_s = config.arm.dt_s
         self.x = self.arm.reset()
         self.k = 0
         self.started = False
-        self.finished = False  # a sim process serves one run and then idles until it is stopped
+        # a sim process serves one run and then idles until it is stopped (``finished`` stays False)
         self.done = False
         self.run_id = ""
         self.late_commands = 0
@@ -225,12 +218,12 @@ class SimService:
     def _advance(self, command: np.ndarray) -> None:
         st = self.arm.step(command)
         stamp = time.time_ns()
-        self._applied_pub.put(msg.encode(msg.ServoApplied(self.k, stamp, st.applied_rad)))
+        self._applied_pub.put(msg.encode(msg.ServoApplied(self.k, stamp, goal_rad=st.applied_rad)))
         self.k += 1
         self.x = st.pose
         if self.k >= self.n_ticks:
             self.done = True
-            self._run_pub.put(msg.encode(msg.RunControl(self.k - 1, stamp, "stop", self.run_id)))
+            self._run_pub.put(msg.encode(msg.RunControl(self.k - 1, stamp, command="stop", run_id=self.run_id)))
             log.info("sim: run %s done after %d ticks", self.run_id, self.k)
             return
         self._publish_pose()
@@ -243,7 +236,7 @@ class SimService:
         else:
             self._pose_pub.put(msg.encode(msg.Pose.from_vector(self.k, stamp, self.x)))
         if self.k % self.shape_every == 0:
-            self._shape_pub.put(msg.encode(msg.ArmShape(self.k, stamp, self.arm.backbone_m())))
+            self._shape_pub.put(msg.encode(msg.ArmShape(self.k, stamp, points_m=self.arm.backbone_m())))
 
     def idle_wait_s(self, now_s: float) -> float:
         """Idle sleep (``common.service.serve``): to the next tick in real time, to the re-send deadline
@@ -289,29 +282,22 @@ class SimService:
             log.warning("sim: pose stream %s (fault injection)", "paused" if paused else "resumed")
         self.pose_paused = paused
 
-    def close(self) -> None:
-        pass
-
-
 def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="run length (default protocol)")
+    add_run_flags(parser, ("duration",))
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the run's seed: the arm's parameter jitter and noise streams (default 0)")
     parser.add_argument("--fault-injection", action="store_true",
                         help="accept runtime fault switches (pose_paused) on the config queryable")
 
 
 def sim(args: argparse.Namespace) -> int:
-    config, own = load_with_service_sections(
-        ExperimentConfig, args.config, args.overrides, {"sim_service": SimServiceParams},
-        defaults=[default_config_path()],
-    )
-    duration_s = args.duration if args.duration is not None else config.protocol.duration_s
-    n_ticks = int(round(duration_s / config.arm.dt_s))
+    tables = cfg.read_tables(args.config, run_overrides(args))
+    config = run_config(tables)
+    params = cfg.build_table(tables, "sim_service", SimServiceParams)
     topics = Topics(args.robot)
     return serve_args(
         args,
-        lambda bus: SimService(bus, config, seed=args.seed, lockstep=args.lockstep, n_ticks=n_ticks,
-                               topics=topics, params=own["sim_service"],
-                               fault_injection=getattr(args, "fault_injection", False)),
+        lambda bus: SimService(bus, config, seed=args.seed, lockstep=args.lockstep, topics=topics, params=params,
+                               fault_injection=args.fault_injection),
     )

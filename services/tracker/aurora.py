@@ -1,4 +1,4 @@
-"""NDI Aurora driver over pyserial (protocol codec: :mod:`services.tracker.aurora_protocol`).
+"""NDI Aurora driver over pyserial (protocol codec: :mod:`core.devices.aurora_protocol`).
 
 Start-up (``open``), as the NDI API prescribes:
 
@@ -26,20 +26,17 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import termios
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import TypeVar
 
-import numpy as np
 import serial
 from scipy.spatial.transform import Rotation
 
-from common.errors import ConfigError, DeviceError
-from services.tracker import aurora_protocol as ap
-from services.tracker.aurora_protocol import ToolPose
+from common.errors import DeviceError
+from core.devices import aurora_protocol as ap
+from core.devices.aurora_protocol import AuroraParams, ToolPose
 
 __all__ = ["AuroraParams", "AuroraTracker", "ToolPose"]
 
@@ -47,70 +44,7 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
-IDENTITY_16 = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
-
 _PORT_ERRORS = (OSError, termios.error)  # serial.SerialException is an OSError
-
-
-@dataclass(frozen=True)
-class AuroraParams:
-    """Serial port, start-up and polling settings, the tool to report and the tracker-to-robot transform.
-
-    ``tool_handle`` 0 means the first handle in each reply. ``tracker_to_robot`` is a 4x4 homogeneous
-    transform, row-major (16 values), rotation orthonormal, translation in m.
-    """
-
-    port: str = "/dev/ttyUSB0"
-    baud: int = 115200
-    use_bx: bool = True
-    timeout_s: float = 0.5
-    reset_timeout_s: float = 3.0
-    break_reset: bool = True
-    comm_settle_s: float = 0.05
-    tool_handle: int = 0
-    tracker_to_robot: tuple[float, ...] = IDENTITY_16
-
-    def __post_init__(self) -> None:
-        if not self.port:
-            raise ConfigError("AuroraParams.port must name a serial device")
-        if self.baud not in ap.COMM_BAUD_CODES:
-            raise ConfigError(
-                f"AuroraParams.baud {self.baud!r} has no Aurora COMM code: {sorted(ap.COMM_BAUD_CODES)}"
-            )
-        for name in ("timeout_s", "reset_timeout_s"):
-            value = getattr(self, name)
-            if not (value > 0 and math.isfinite(value)):
-                raise ConfigError(f"AuroraParams.{name} must be positive and finite, got {value!r}")
-        if not (self.comm_settle_s >= 0 and math.isfinite(self.comm_settle_s)):
-            raise ConfigError(f"AuroraParams.comm_settle_s must be >= 0, got {self.comm_settle_s!r}")
-        if not 0 <= self.tool_handle <= 0xFF:
-            raise ConfigError(
-                f"AuroraParams.tool_handle must be 0 (first) or a handle 1..255, got {self.tool_handle!r}"
-            )
-        check_transform(self.tracker_to_robot, "AuroraParams.tracker_to_robot")
-
-    def transform(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(R (3, 3), t_m (3,))`` of ``tracker_to_robot``."""
-        return split_transform(self.tracker_to_robot)
-
-
-def check_transform(values: tuple[float, ...], name: str) -> None:
-    """ConfigError unless ``values`` is a row-major 4x4 rigid transform."""
-    if len(values) != 16:
-        raise ConfigError(f"{name} must have 16 values (row-major 4x4), got {len(values)}")
-    m = np.array(values, dtype=np.float64).reshape(4, 4)
-    if not np.all(np.isfinite(m)):
-        raise ConfigError(f"{name} must be finite")
-    if not np.allclose(m[3], (0.0, 0.0, 0.0, 1.0), atol=0.0):
-        raise ConfigError(f"{name}: last row must be 0 0 0 1, got {m[3].tolist()}")
-    r = m[:3, :3]
-    if not (np.allclose(r.T @ r, np.eye(3), atol=1e-6) and np.linalg.det(r) > 0):
-        raise ConfigError(f"{name}: the 3x3 block is not a rotation (orthonormal, det +1)")
-
-
-def split_transform(values: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
-    m = np.array(values, dtype=np.float64).reshape(4, 4)
-    return m[:3, :3].copy(), m[:3, 3].copy()
 
 
 class AuroraTracker:

@@ -29,8 +29,8 @@ handles, TSTART) until the device answers again. The service keeps running throu
 
 Configuration: the ``[tracker]`` table of the config files every service reads (``config/default.toml``
 <- each ``--config`` <- ``--set tracker.key=value``), with ``[tracker.aurora]`` the
-:class:`~services.tracker.aurora.AuroraParams`; see ``config/emulated.toml``. The other tables are the
-experiment config (validated here too) and the other services' (set aside).
+:class:`~core.devices.aurora_protocol.AuroraParams`, as :class:`~core.devices.tables.TrackerConfig`; see
+``config/emulated.toml``. The service builds only that table (``softsmith up`` checks them all).
 """
 
 from __future__ import annotations
@@ -39,61 +39,21 @@ import argparse
 import logging
 import math
 import time
-from collections.abc import Iterable
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
+from common import config as cfg
 from common import messages as msg
 from common.bus import Bus
 from common.errors import ConfigError, DeviceError, MessageError
-from common.service import (
-    add_service_arguments,
-    load_with_service_sections,
-    serve_args,
-)
+from common.service import Service, add_service_arguments, serve_args
 from common.topics import Topics
-from services.tracker.aurora import AuroraParams, AuroraTracker, ToolPose
-from services.tracker.aurora_protocol import HANDLE_VALID
+from core.devices.aurora_protocol import HANDLE_VALID
+from core.devices.tables import TrackerConfig
+from services.tracker.aurora import AuroraTracker, ToolPose
 
 log = logging.getLogger("softsmith.tracker")
 
-PACES = ("frames", "fixed")
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    """The ``[tracker]`` table: the Aurora, the pace and the reconnect policy (see the module docstring)."""
-
-    aurora: AuroraParams = field(default_factory=AuroraParams)
-    pace: str = "frames"
-    poll_hz: float = 200.0
-    reopen_s: float = 1.0
-    lost_after_failures: int = 3
-
-    def __post_init__(self) -> None:
-        if self.pace not in PACES:
-            raise ConfigError(f"tracker.pace {self.pace!r} not in {PACES}")
-        if not (0 < self.poll_hz <= 1000):
-            raise ConfigError(f"tracker.poll_hz must be in (0, 1000], got {self.poll_hz!r}")
-        if not (self.reopen_s > 0 and math.isfinite(self.reopen_s)):
-            raise ConfigError(f"tracker.reopen_s must be positive and finite, got {self.reopen_s!r}")
-        n = self.lost_after_failures
-        if isinstance(n, bool) or not isinstance(n, int) or not n >= 1:
-            raise ConfigError(f"tracker.lost_after_failures must be an integer >= 1, got {n!r}")
-
-
-def load_tracker_config(paths: Iterable[str | Path] = (), overrides: Iterable[str] = ()) -> TrackerConfig:
-    """The ``[tracker]`` table of ``config/default.toml`` <- each file <- each override, as a
-    :class:`TrackerConfig`; the experiment tables are validated too (a bad key anywhere fails here)."""
-    from experiments.config import ExperimentConfig, default_config_path
-
-    _config, own = load_with_service_sections(ExperimentConfig, paths, overrides, {"tracker": TrackerConfig},
-                                              defaults=[default_config_path()])
-    return own["tracker"]
-
-
-class TrackerService:
+class TrackerService(Service):
     """The Aurora behind ``tracker/pose``; see the module docstring for pace, ticks and faults."""
 
     name = "tracker"
@@ -111,7 +71,6 @@ class TrackerService:
         self.wait_start = wait_start
         self.tracker = tracker if tracker is not None else AuroraTracker(config.aurora)
         self.period_s = 1.0 / config.poll_hz
-        self.finished = False
         self.decode = msg.DecodeCounter()
         self._pose_pub = bus.publisher(topics.pose)
         self._control = bus.queue(topics.run_control, 64)
@@ -202,8 +161,8 @@ class TrackerService:
         if not self.publishing:
             return
         try:
-            pose = msg.Pose(self.tick, time.time_ns(), tool.position_m, tool.orientation_xyzw,
-                            frame=tool.frame, valid=True)
+            pose = msg.Pose(self.tick, time.time_ns(), position_m=tool.position_m,
+                            orientation_xyzw=tool.orientation_xyzw, frame=tool.frame, valid=True)
         except MessageError as exc:  # e.g. a quaternion far from unit norm: garbage, not a pose
             self.counters["rejected_poses"] += 1
             log.debug("tracker: frame %d rejected: %s", tool.frame, exc)
@@ -292,6 +251,6 @@ def tracker(args: argparse.Namespace) -> int:
     if args.lockstep:
         raise ConfigError("softsmith tracker runs in real time only (the tracker is the clock); "
                           "drop --lockstep")
-    config = load_tracker_config(args.config, args.overrides)
+    config = cfg.load_table("tracker", TrackerConfig, args.config, args.overrides)
     topics = Topics(args.robot)
     return serve_args(args, lambda bus: TrackerService(bus, config, topics=topics, wait_start=args.wait_start))

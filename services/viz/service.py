@@ -55,7 +55,8 @@ from typing import Any
 
 import rerun as rr
 
-from common.bus import Bus, BusConfig, ZenohBus
+from common.bus import Bus, BusConfig
+from common.bus.zenoh_bus import ZenohBus
 from common.errors import BusError, ConfigError, InputError, SoftsmithError
 from common.messages import MessageRejected, decode_any
 from common.topics import Topics, check_name

@@ -4,7 +4,7 @@ The PyPI wheel ships no ``zenohd``; a Python session opened in ``mode="router"``
 peers, liveliness and queries just as well. Multicast scouting is off; it listens only on the
 explicit ``tcp/HOST:PORT`` endpoints given.
 
-    softsmith router --listen tcp/127.0.0.1:7447        (or: python -m common.router ...)
+    softsmith router --listen tcp/127.0.0.1:7447        (or: python -m deploy.router ...)
 
 SIGINT/SIGTERM close the session cleanly and exit 0.
 """
@@ -19,7 +19,8 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from common.bus import DEFAULT_ENDPOINT, ENV_CONFIG_FILE, ENV_LISTEN, BusConfig, ZenohBus
+from common.bus import DEFAULT_ENDPOINT, ENV_CONFIG_FILE, ENV_LISTEN, BusConfig
+from common.bus.zenoh_bus import ZenohBus
 from common.errors import BusError, ConfigError
 
 log = logging.getLogger("softsmith.router")
@@ -34,7 +35,7 @@ def run_router(
 ) -> None:
     """Open a router listening on ``listen``; set ``ready`` once listening; close it when ``stop`` is set.
 
-    ``zenoh_config_file`` (a Zenoh JSON5 file, e.g. TLS + access control from ``common.security``) is read
+    ``zenoh_config_file`` (a Zenoh JSON5 file, e.g. TLS + access control from ``deploy.security``) is read
     first; softsmith's own keys (mode, endpoints, multicast scouting off) are applied over it.
     Raises ConfigError for a bad endpoint and BusError if the session cannot be opened (port taken).
     """

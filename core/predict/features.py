@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.errors import ConfigError, InputError
-from services.predictor.ldn import LDNBank, LDNParams
+from core.predict.ldn import LDNBank, LDNParams
 
 #: The paper's variants: method name -> (kind, default size: LDN order or history length).
 METHODS: dict[str, tuple[str, int]] = {"ldn3": ("ldn", 3), "hist3": ("hist", 3), "hist7": ("hist", 7)}
@@ -115,6 +115,21 @@ class FeatureBuilder:
             self._history = np.concatenate([u[:, None], self._history[:, :-1]], axis=1)
             self._features = self._history.reshape(-1).copy()
         return self._features.copy()
+
+    def set_state(self, center_rad: np.ndarray, features: np.ndarray) -> None:
+        """Put the builder back into a saved state (a snapshot): its state is exactly its feature vector (the
+        LDN states, or the centred history, servo-major), so (centre, features) determine it."""
+        centre = self._check(center_rad)
+        feats = np.asarray(features, dtype=float)
+        if feats.shape != (self.dim,) or not np.all(np.isfinite(feats)):
+            raise InputError(f"features must be {self.dim} finite values, got shape {feats.shape}")
+        shaped = feats.reshape(self.n_servos, self.size_per_servo)
+        self.center_rad = centre.copy()
+        if self._bank is not None:
+            self._bank.state = shaped
+        else:
+            self._history = shaped.copy()
+        self._features = feats.copy()
 
     @property
     def features(self) -> np.ndarray:

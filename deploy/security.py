@@ -24,8 +24,8 @@ Zenoh 1.x configuration keys used (``transport/link/tls``): ``root_ca_certificat
 Certificates are made with the ``openssl`` command line (the Python ``cryptography`` package is not
 installed here): EC P-256 keys, SHA-256 signatures, X.509 v3 with the extensions rustls requires.
 
-    python -m common.security certs --out certs/ --robot sim0 --host 127.0.0.1 --host lab-router.local
-    python -m common.security router --listen tls/0.0.0.0:7447 --zenoh-config certs/router.json5
+    python -m deploy.security certs --out certs/ --robot sim0 --host 127.0.0.1 --host lab-router.local
+    python -m deploy.security router --listen tls/0.0.0.0:7447 --zenoh-config certs/router.json5
 
 ``certs`` writes ``ca.pem`` (+ ``ca.key``, keep it off the lab machines), ``<name>.pem``/``<name>.key``
 and ``<name>.json5`` for every service (each file also sets 16 transmission batches per priority,
@@ -52,8 +52,8 @@ from typing import Any
 
 from common.bus import BusConfig, check_endpoint
 from common.errors import ConfigError, SoftsmithError
-from common.router import run_router
 from common.topics import SERVICES, Topics, check_name
+from deploy.router import run_router
 
 log = logging.getLogger("softsmith.security")
 
@@ -225,7 +225,7 @@ def client_config(client: Credentials) -> dict[str, Any]:
 
 def tx_queue_config(batches: int = MAX_TX_QUEUE_BATCHES) -> dict[str, Any]:
     """Zenoh config entries giving every priority's transmission queue ``batches`` batches (Zenoh's
-    default is 2). Why more: ``experiments.launcher.TX_QUEUE_BATCHES`` (samples lost under CPU contention
+    default is 2). Why more: ``deploy.launcher.TX_QUEUE_BATCHES`` (samples lost under CPU contention
     with 2, none with 16; a put still never waits longer than Zenoh's 1 ms ``wait_before_drop``)."""
     if isinstance(batches, bool) or not isinstance(batches, int) or not 1 <= batches <= MAX_TX_QUEUE_BATCHES:
         raise ConfigError(f"transmission queue batches must be an integer 1-{MAX_TX_QUEUE_BATCHES}, got {batches!r}")
@@ -303,12 +303,12 @@ def make_deployment(directory: str | Path, robot: str = "sim0", *, hosts: Iterab
 
 def run_secure_router(listen: Sequence[str], config_file: str | Path, stop: threading.Event, *,
                       ready: threading.Event | None = None) -> None:
-    """:func:`common.router.run_router` with the TLS + ACL config file; closes when ``stop`` is set."""
+    """:func:`deploy.router.run_router` with the TLS + ACL config file; closes when ``stop`` is set."""
     run_router(listen, stop, ready=ready, zenoh_config_file=str(config_file))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m common.security", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m deploy.security", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     certs = sub.add_parser("certs", help="make a CA, certificates and Zenoh config files for a deployment")
     certs.add_argument("--out", required=True, metavar="DIR")

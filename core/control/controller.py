@@ -36,9 +36,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from common.errors import ConfigError, InputError
-from services.controller.estimator import EstimatorParams, InputEstimator
-from services.controller.sindy import SindyModel
-from services.controller.stsmc import STSMCParams, SuperTwisting
+from core.control.estimator import EstimatorParams, InputEstimator
+from core.control.sindy import SindyModel
+from core.control.stsmc import STSMCParams, SuperTwisting
 
 GAIN_FACTORS: dict[str, float] = {"low": 1.0, "medium": 2.0, "high": 3.0}
 

@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike
 from scipy import signal
 
 from common.errors import ConfigError, InputError
-from services.controller.sindy import SindyModel, feature_names, n_library_terms
+from core.control.sindy import SindyModel, feature_names, n_library_terms
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The simulated two-module cable-driven soft arm (the plant), a pure object.
 
 Model (reference ``arm-and-controller.md``, "Dynamics"): lumped PCC dynamics in q in R^6
-(``(dx, dy, dL)`` per module, see :mod:`services.sim.kinematics`)
+(``(dx, dy, dL)`` per module, see :mod:`core.plant.kinematics`)
 
     M(q) q_ddot + C(q, q_dot) q_dot + D q_dot + K q + G(q) = -A^T T
 
@@ -43,7 +43,7 @@ import scipy.linalg
 from numba import njit
 
 from common.errors import ConfigError, InputError, NumericalError
-from services.sim import kinematics as kin
+from core.plant import kinematics as kin
 
 # ----------------------------------------------------------------------------------------------
 # Parameters

@@ -19,7 +19,7 @@ along the module-2 axis and rotates by ``R_base^T`` so the sensor frame is align
 when the arm is straight (the measured orientation is then a rotation vector near 0, far from the
 pi-ambiguity of rotation vectors). A pose is ``[position_m (3), rotation vector_rad (3)]``.
 
-The numba kernels here (names starting with ``_``) are the hot path of :mod:`services.sim.arm`; the
+The numba kernels here (names starting with ``_``) are the hot path of :mod:`core.plant.arm`; the
 public functions are plain-numpy conveniences for tests, visualisation and analysis.
 """
 

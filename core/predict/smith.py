@@ -40,8 +40,8 @@ import numpy as np
 
 from common.config import to_dict
 from common.errors import ConfigError, InputError
-from services.predictor.features import FeatureBuilder, FeatureParams
-from services.predictor.krlst import KRLST, KRLSTParams
+from core.predict.features import FeatureBuilder, FeatureParams
+from core.predict.krlst import KRLST, KRLSTParams
 
 POSE_DIM = 6
 
@@ -73,11 +73,19 @@ class NormalisationParams:
 
 @dataclass(frozen=True)
 class PredictorParams:
-    """Everything the learned Smith predictor needs; ``features.method`` picks ldn3 / hist3 / hist7."""
+    """Everything the learned Smith predictor needs; ``features.method`` picks ldn3 / hist3 / hist7.
 
+    ``enabled`` says whether a run uses the predictor at all (false: the baseline, ``--method baseline``);
+    the predictor object itself does not read it.
+    """
+
+    enabled: bool = True
     features: FeatureParams = field(default_factory=FeatureParams)
     normalisation: NormalisationParams = field(default_factory=NormalisationParams)
     krlst: KRLSTParams = field(default_factory=KRLSTParams)
+
+#: the sections of PredictorParams that shape the learned state (a snapshot must match them)
+LEARNED_SECTIONS = ("features", "normalisation", "krlst")
 
 
 @dataclass(frozen=True)
@@ -251,7 +259,8 @@ class LearnedSmithPredictor:
                     raise ConfigError(f"snapshot {name} = {state[name]!r}, this predictor has "
                                       f"{getattr(self, name)!r}")
             mine = to_dict(self.params)
-            for section, value in mine.items():
+            for section in LEARNED_SECTIONS:
+                value = mine[section]
                 if state["params"].get(section) != value:
                     raise ConfigError(f"snapshot predictor.{section} = {state['params'].get(section)!r} "
                                       f"differs from this predictor's {value!r}")
@@ -276,25 +285,12 @@ class LearnedSmithPredictor:
             raise InputError(f"snapshot buffer of {ticks.size} ticks does not fit delay {self.delay_ticks}")
         # everything checked: now change the state
         self.model = model
-        _set_feature_state(self.features, centre, feats)
+        self.features.set_state(centre, feats)
         self._x_ref = x_ref
         self._buffer = deque(((int(t), z.copy(), x.copy()) for t, z, x in zip(ticks, zs, xs, strict=True)),
                              maxlen=self.delay_ticks + 1)
         self._last_tick = last_tick
         self.updates, self.relearns = counters
-
-
-def _set_feature_state(builder: FeatureBuilder, centre_rad: np.ndarray, features: np.ndarray) -> None:
-    """Put a FeatureBuilder back into a saved state. Its state is exactly its feature vector (the LDN
-    states, or the centred history, servo-major), so (centre, features) determine it; FeatureBuilder has
-    no setter for it, hence the private attributes here."""
-    shaped = features.reshape(builder.n_servos, builder.size_per_servo)
-    builder.center_rad = centre_rad.copy()
-    if builder._bank is not None:
-        builder._bank.state = shaped
-    else:
-        builder._history = shaped.copy()
-    builder._features = features.copy()
 
 
 def _check_rows(name: str, value: Any, n_rows: int, n_cols: int) -> np.ndarray:

@@ -1,0 +1,62 @@
+"""The command-line flags of a run - ``--method``, ``--gain``, ``--trajectory``, ``--duration`` - as aliases of
+their config keys (:mod:`core.run.config`), shared by every command that runs or serves a run.
+
+A flag left out leaves its key to the config files and ``--set``; a flag given becomes ``--set`` overrides
+appended after the user's (:func:`common.config.alias_overrides`), so it wins over the files, and a flag and a
+``--set`` of the same key with different values are an error naming both (``softsmith experiment --method
+ldn3 --set predictor.features.method=hist7``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterable
+from typing import Any
+
+from common.config import alias_overrides
+from core.control.trajectories import TRAJECTORY_NAMES
+from core.run.config import GAIN_CHOICES, METHOD_CHOICES, gain_settings, method_settings
+
+FLAGS = ("method", "gain", "trajectory", "duration")
+
+
+def add_run_flags(parser: argparse.ArgumentParser, flags: Iterable[str] = FLAGS) -> None:
+    """Add the run flags named in ``flags`` (each defaults to None: the config decides)."""
+    flags = tuple(flags)
+    if "method" in flags:
+        parser.add_argument("--method", choices=METHOD_CHOICES, default=None,
+                            help="the predictor: baseline (none) or a learned one; alias of predictor.enabled "
+                            "and predictor.features.method (default: the config's, ldn3)")
+    if "gain" in flags:
+        parser.add_argument("--gain", choices=GAIN_CHOICES, default=None,
+                            help="the paper's gain: k1 x1, x2, x3; alias of controller.gain_factor_k1 "
+                            "(default: the config's, medium)")
+    if "trajectory" in flags:
+        parser.add_argument("--trajectory", choices=TRAJECTORY_NAMES, default=None,
+                            help="the reference; alias of trajectory.name (default: the config's, spiral_circle)")
+    if "duration" in flags:
+        parser.add_argument("--duration", type=float, default=None, metavar="S",
+                            help="run length in s; alias of protocol.duration_s (default: the config's, 60)")
+
+
+def flag_settings(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    """The run flags given in ``args`` -> the config keys each stands for (flag text -> {key: value})."""
+    out: dict[str, dict[str, Any]] = {}
+    method = getattr(args, "method", None)
+    if method is not None:
+        out[f"--method {method}"] = method_settings(method)
+    gain = getattr(args, "gain", None)
+    if gain is not None:
+        out[f"--gain {gain}"] = gain_settings(gain)
+    trajectory = getattr(args, "trajectory", None)
+    if trajectory is not None:
+        out[f"--trajectory {trajectory}"] = {"trajectory.name": trajectory}
+    duration = getattr(args, "duration", None)
+    if duration is not None:
+        out[f"--duration {duration:g}"] = {"protocol.duration_s": float(duration)}
+    return out
+
+
+def run_overrides(args: argparse.Namespace) -> list[str]:
+    """``args.overrides`` (the ``--set`` values) followed by what the given run flags stand for."""
+    return alias_overrides(flag_settings(args), getattr(args, "overrides", []))

@@ -1,0 +1,55 @@
+"""``softsmith alive [SERVICE ...]``: the healthcheck of a stack (docker-compose, systemd, a lab's monitor).
+
+Exit 0 when a client session to the router opens and every named service's liveliness token is there, 1
+otherwise, with one line saying which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from common.bus import DEFAULT_ENDPOINT, ENV_CONFIG_FILE, ENV_CONNECT, BusConfig
+from common.bus.zenoh_bus import ZenohBus
+from common.errors import BusError, ConfigError
+from common.topics import Topics
+
+
+def add_alive_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("services", nargs="*", metavar="SERVICE",
+                        help="services whose liveliness token must be present (none: only the router)")
+    parser.add_argument("--robot", default="sim0", help="robot name: the namespace softsmith/<robot>")
+    parser.add_argument("--connect", action="append", default=[], metavar="tcp/HOST:PORT",
+                        help=f"router endpoint(s) (default ${ENV_CONNECT} or {DEFAULT_ENDPOINT})")
+    parser.add_argument("--timeout", type=float, default=3.0, metavar="S",
+                        help="how long to wait (default 3 s)")
+
+
+def alive(args: argparse.Namespace) -> int:
+    """Exit 0 if a client session to the router opens and every named service is alive, else 1.
+
+    Always a client, whatever SOFTSMITH_ZENOH_MODE says (the router's container checks the router
+    through its own listen endpoint); endpoints from ``--connect``, else SOFTSMITH_ZENOH_CONNECT. In a TLS
+    deployment SOFTSMITH_ZENOH_CONFIG_FILE names the Zenoh config with the checking party's certificate
+    (the service's own file in its container); the endpoints are then ``tls/HOST:PORT``.
+    """
+    if not args.timeout > 0:
+        raise ConfigError(f"--timeout must be > 0, got {args.timeout}")
+    topics = Topics(args.robot)
+    keys = [topics.alive(name) for name in args.services]
+    env = os.environ.get(ENV_CONNECT, DEFAULT_ENDPOINT)
+    connect = args.connect or [e.strip() for e in env.split(",") if e.strip()]
+    config = BusConfig(mode="client", connect=tuple(connect), connect_timeout_ms=int(args.timeout * 1000),
+                       zenoh_config_file=os.environ.get(ENV_CONFIG_FILE, "").strip())
+    router = ", ".join(connect)
+    try:
+        with ZenohBus(config) as bus:
+            if bus.wait_alive(keys, timeout_s=args.timeout):
+                print(f"alive: router {router}" + (f"; {', '.join(args.services)}" if keys else ""))
+                return 0
+            missing = [name for name, key in zip(args.services, keys, strict=True) if not bus.alive(key)]
+    except BusError as exc:
+        print(f"not alive: router {router} does not answer ({exc})")
+        return 1
+    print(f"not alive: {', '.join(missing) or 'a token came and went'} (router {router})")
+    return 1
