@@ -49,11 +49,11 @@ from common import messages as msg
 from common.bus.zenoh_bus import ZenohBus
 from common.errors import BusError, ConfigError, SoftsmithError
 from common.topics import Topics
+from core.run.bus_trace import metrics_of, trace_from_messages
 from core.run.config import RunConfig, gain_of, method_of, run_config
 from core.run.flags import add_run_flags, run_overrides
 from deploy.security import make_deployment
 from deploy.stack import DEVICE_DRIVERS, Stack, free_port, stack_zenoh_config, wait_port
-from experiments.bus_trace import metrics_of, trace_from_messages
 from experiments.commands import add_seed_argument, print_table
 from services.recorder.mcap_io import read_mcap
 

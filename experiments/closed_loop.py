@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from common.messages import pose_vector_as_transmitted as as_transmitted
 from core.control.sindy import SindyModel
 from core.run.config import RunConfig, gain_of, method_of, with_run
+from core.run.metrics import RunMetrics, run_metrics
 from core.run.parts import initial_command_rad, load_model, make_arm, make_controller, make_observer, make_predictor
-from experiments.metrics import RunMetrics, run_metrics
-from experiments.trace import Trace
+from core.run.trace import Trace
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments.trace import Trace  # noqa: E402
+from core.run.trace import Trace  # noqa: E402
 
 
 def plot_run(trace: Trace, path: str | Path, *, title: str | None = None) -> Path:

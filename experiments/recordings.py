@@ -4,7 +4,7 @@ What comes out is a :class:`~experiments.tuning.Recording`: row k is tick k, ``p
 pose x_k and ``applied_rad[k]`` the command applied at tick k (u_k, after the servo clamp). By the
 timing convention x_k reflects the applied commands up to about u_{k-D}.
 
-- ``.npz``: a :class:`~experiments.trace.Trace` (``softsmith experiment``, or the ``trace.npz`` of
+- ``.npz``: a :class:`~core.run.trace.Trace` (``softsmith experiment``, or the ``trace.npz`` of
   ``softsmith up``): ``pose`` and ``applied_rad``; ``dt_s`` and ``delay_ticks`` from its meta, else
   from ``config.arm``.
 - ``.mcap``: the recorder's file of ``softsmith up``. ``<robot>/tracker/pose`` of tick k gives x_k and
@@ -34,7 +34,7 @@ from common import messages as msg
 from common.errors import RecordingError
 from common.topics import Topics
 from core.run.config import RunConfig
-from experiments.trace import Trace
+from core.run.trace import Trace
 from experiments.tuning import Recording
 
 log = logging.getLogger("softsmith.recordings")

@@ -9,7 +9,7 @@ itself, so no trace crosses the process boundary.
 A study folder::
 
     study.json                      the settings; a rerun into the same folder must use the same ones
-    runs/<method>-<gain>-seed<N>.npz   the run's trace (``experiments.trace.Trace``)
+    runs/<method>-<gain>-seed<N>.npz   the run's trace (``core.run.trace.Trace``)
     runs/<method>-<gain>-seed<N>.json  its metrics, written last: its presence means the run is done
     failed.json                     run name -> error text for runs that raised (retried by a rerun)
     results.csv                     one row per run x phase (the tidy table)

@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common.errors import RecordingError  # noqa: E402
-from experiments.trace import Trace  # noqa: E402
+from core.run.trace import Trace  # noqa: E402
 
 GAINS = ("low", "medium", "high")
 LEARNERS = ("ldn3", "hist3", "hist7")

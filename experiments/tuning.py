@@ -20,7 +20,7 @@ from core.control.observer import VelocityObserver
 from core.predict.features import FeatureParams
 from core.predict.smith import LearnedSmithPredictor, PredictorParams
 from core.run.config import RunConfig
-from experiments.trace import Trace
+from core.run.trace import Trace
 
 
 @dataclass(frozen=True)

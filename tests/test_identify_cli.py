@@ -28,6 +28,7 @@ from core.control.identify import aligned_rows, excitation_signal
 from core.control.sindy import SindyModel, feature_names, n_library_terms
 from core.plant.arm import Arm
 from core.run.config import load_run_config
+from core.run.trace import Trace
 from experiments.identification import (
     IdentificationParams,
     excite_arm,
@@ -35,7 +36,6 @@ from experiments.identification import (
     input_jacobian_check,
     multi_step_error,
 )
-from experiments.trace import Trace
 from services.recorder.mcap_io import McapRecorder
 
 WEIGHTS = "controller.estimator.residual_weights=[1.0, 1.0, 0.0, 0.0, 0.0, 0.0]"

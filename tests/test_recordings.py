@@ -14,8 +14,8 @@ from common.cli import main
 from common.errors import ConfigError, RecordingError
 from common.topics import Topics
 from core.run.config import RunConfig
+from core.run.trace import Trace
 from experiments.recordings import load_recording
-from experiments.trace import Trace
 from services.recorder.mcap_io import McapRecorder
 
 CONFIG = RunConfig()

@@ -10,8 +10,8 @@ import pytest
 from common import messages as msg
 from common.bus import MemoryBus, MemoryHub
 from common.topics import Topics
+from core.run.bus_trace import trace_from_messages
 from core.run.config import load_run_config, with_run
-from experiments.bus_trace import trace_from_messages
 from experiments.closed_loop import run_experiment
 from services.controller.service import ControllerService
 from services.predictor.service import PredictorService

@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-from experiments.metrics import RunMetrics, run_metrics
+from core.run.metrics import RunMetrics, run_metrics
+from core.run.trace import Trace
 from experiments.study import (
     QUICK_OVERRIDES,
     StudySpec,
@@ -33,7 +34,6 @@ from experiments.study import (
     spec_from_args,
     study,
 )
-from experiments.trace import Trace
 
 DT_S = 0.02
 DELAY_TICKS = 7

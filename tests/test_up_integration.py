@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from core.run.config import load_run_config
+from core.run.trace import Trace
 from experiments.closed_loop import run_experiment
-from experiments.trace import Trace
 
 DURATION_S = 10.0
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.trace import Trace
+from core.run.trace import Trace
 
 DURATION_S = 5.0
 SEED = 4

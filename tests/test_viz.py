@@ -39,7 +39,7 @@ from common.messages import (
     encode,
 )
 from common.topics import Topics
-from experiments.trace import Trace
+from core.run.trace import Trace
 from services.viz.blueprint import make_blueprint
 from services.viz.logging import RunLogger
 from services.viz.service import VizParams, WebViewer, loopback_port, run_viz

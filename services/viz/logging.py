@@ -56,7 +56,7 @@ from common.messages import (
 )
 
 if TYPE_CHECKING:  # only for the annotation: the viewer does not depend on experiments/
-    from experiments.trace import Trace
+    from core.run.trace import Trace
 
 M_TO_MM = 1e3
 N_SERVOS = 6
@@ -373,7 +373,7 @@ class RunLogger:
     # -- a whole in-process run
 
     def log_trace(self, trace: Trace) -> None:
-        """Log an in-process :class:`~experiments.trace.Trace` with ``send_columns`` (row k = tick k, time
+        """Log an in-process :class:`~core.run.trace.Trace` with ``send_columns`` (row k = tick k, time
         ``trace.t_s``): the same entities as the live stream except the backbone, predictor stats and
         mode, which a Trace does not hold; ``run/meta`` gets ``trace.meta`` as JSON. The modelling
         error and actual change use ``trace.target`` (x_{k+D} - x_k; rows without a future are skipped).

@@ -14,24 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import ConfigError
-from experiments.trace import Trace
+from core.run.trace import Trace
 
 PHASES = ("transient", "stable")
-
-
-@dataclass(frozen=True)
-class ProtocolParams:
-    """The experiment's protocol: duration and the split into phases."""
-
-    duration_s: float = 60.0
-    transient_end_s: float = 22.3
-
-    def __post_init__(self) -> None:
-        if not self.duration_s > 0:
-            raise ConfigError(f"duration_s must be > 0, got {self.duration_s}")
-        if not self.transient_end_s > 0:
-            raise ConfigError(f"transient_end_s must be > 0, got {self.transient_end_s}")
 
 
 def phase_masks(t_s: np.ndarray, transient_end_s: float) -> dict[str, np.ndarray]:

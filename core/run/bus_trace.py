@@ -1,4 +1,4 @@
-"""Rebuild a run's :class:`~experiments.trace.Trace` from the messages it put on the bus.
+"""Rebuild a run's :class:`~core.run.trace.Trace` from the messages it put on the bus.
 
 Used by ``softsmith up`` (from the recorder's MCAP file) and by the equivalence tests: row k of the
 trace takes ``tracker/pose`` of tick k (x_k), ``controller/state`` of tick k (r_k, x_p,k), ``servos/command``
@@ -18,8 +18,8 @@ import numpy as np
 from common import messages as msg
 from common.errors import RecordingError
 from common.topics import Topics
-from experiments.metrics import run_metrics
-from experiments.trace import Trace
+from core.run.metrics import run_metrics
+from core.run.trace import Trace
 
 
 def trace_from_messages(
