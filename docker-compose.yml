@@ -7,7 +7,7 @@
 # - Endpoints come from the environment (SOFTSMITH_ZENOH_MODE / _CONNECT / _LISTEN): every service is a
 #   client of tcp/router:7447; multicast scouting is off everywhere (softsmith's default), nothing scouts.
 # - Every process, the router included, reads config/zenoh-stack.json5 (in the image; written from
-#   deploy.launcher.stack_zenoh_config, as `softsmith up` writes runs/<id>/zenoh.json5): 16 transmit
+#   deploy.stack.stack_zenoh_config, as `softsmith up` writes runs/<id>/zenoh.json5): 16 transmit
 #   batches per priority instead of Zenoh's 2, without which samples were dropped under load (docs/lab-deployment.md).
 # - Health: `softsmith alive SERVICE` passes when the service's liveliness token is on the router (the
 #   router's own check opens a client session to it).
@@ -121,7 +121,8 @@ services:
   controller:
     build: .
     image: softsmith:latest
-    command: ["controller", "--robot", "${SOFTSMITH_ROBOT:-arm0}", "--gain", "${SOFTSMITH_GAIN:-medium}"]
+    command: ["controller", "--robot", "${SOFTSMITH_ROBOT:-arm0}", "--gain", "${SOFTSMITH_GAIN:-medium}",
+              "--method", "${SOFTSMITH_METHOD:-ldn3}"]
     environment:
       SOFTSMITH_ZENOH_CONFIG_FILE: "/app/config/zenoh-stack.json5"
       SOFTSMITH_ZENOH_MODE: "client"

@@ -38,7 +38,7 @@ from common.bus.zenoh_bus import ZenohBus
 from common.topics import Topics
 from core.plant.arm import Arm
 from core.run.config import load_run_config
-from deploy.launcher import Stack, free_port, wait_port
+from deploy.stack import Stack, free_port, wait_port
 from experiments.closed_loop import run_experiment
 
 N_TICKS = 1000
@@ -74,7 +74,7 @@ def _latency(path: str) -> tuple[np.ndarray, np.ndarray]:
             stack.start("controller", ctl)
         else:
             names = ["controller"]
-            stack.start("controller", [*ctl, "--baseline"])
+            stack.start("controller", [*ctl, "--method", "baseline"])
         topics = Topics("bench")
         with ZenohBus(BusConfig(mode="client", connect=(stack.endpoint,))) as bus:
             assert bus.wait_alive([topics.alive(n) for n in names], 90), "services did not come up"

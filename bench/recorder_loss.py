@@ -4,7 +4,7 @@ processes, for a given transmission-queue length (not part of ``python -m bench`
     python -m bench.recorder_loss --batches 2  --hogs 3 --duration 60      # Zenoh's default queues
     python -m bench.recorder_loss --batches 16 --hogs 3 --duration 60      # softsmith's (the default)
 
-Runs ``up`` in this process with ``deploy.launcher.TX_QUEUE_BATCHES`` set to ``--batches`` (so every
+Runs ``up`` in this process with ``deploy.stack.TX_QUEUE_BATCHES`` set to ``--batches`` (so every
 process of the stack gets that queue length), ``--hogs`` busy-looping processes beside it, and prints one
 JSON line: per key, published (the publishers' own counters) minus recorded (the recorder's), without
 ``launcher/run`` (the launcher's start messages are not counted by a service), plus the late commands and
@@ -33,10 +33,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="/tmp/recorder_loss", help="parent folder of the run folders")
     args = parser.parse_args(argv)
 
-    import deploy.launcher as launcher
+    import deploy.stack as stack
     from common import cli
+    from deploy.launcher import message_counts
 
-    launcher.TX_QUEUE_BATCHES = args.batches
+    stack.TX_QUEUE_BATCHES = args.batches
     for key in [k for k in os.environ if k.startswith("SOFTSMITH_ZENOH")]:
         del os.environ[key]  # the stack's own router and settings only
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.hogs)]
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         print(out.getvalue(), file=sys.stderr)
         return rc
     summary = json.loads(out.getvalue().strip().splitlines()[-1])
-    published, recorded, status = launcher.message_counts(Path(summary["run_dir"]))
+    published, recorded, status = message_counts(Path(summary["run_dir"]))
     lost = {key.split("/", 2)[-1]: n - recorded.get(key, 0) for key, n in published.items()
             if n != recorded.get(key, 0) and not key.endswith("/launcher/run")}
     print(json.dumps({

@@ -104,7 +104,7 @@ MAX_ARRIVAL_PASSES = 8
 
 
 class ArrivalPasses:
-    """The arrival handler of a ``poll_on_arrival`` service (module docstring, "Passes on arrival").
+    """The arrival handler of a ``poll_on_arrival`` service (docs/architecture.md, "Concurrency").
 
     ``lock`` serialises every pass; ``deadline_s`` is the monotonic time the main loop sleeps to, set
     by the main loop under the lock; ``error`` is an exception a pass raised on the receive thread.

@@ -225,7 +225,7 @@ def client_config(client: Credentials) -> dict[str, Any]:
 
 def tx_queue_config(batches: int = MAX_TX_QUEUE_BATCHES) -> dict[str, Any]:
     """Zenoh config entries giving every priority's transmission queue ``batches`` batches (Zenoh's
-    default is 2). Why more: ``deploy.launcher.TX_QUEUE_BATCHES`` (samples lost under CPU contention
+    default is 2). Why more: ``deploy.stack.TX_QUEUE_BATCHES`` (samples lost under CPU contention
     with 2, none with 16; a put still never waits longer than Zenoh's 1 ms ``wait_before_drop``)."""
     if isinstance(batches, bool) or not isinstance(batches, int) or not 1 <= batches <= MAX_TX_QUEUE_BATCHES:
         raise ConfigError(f"transmission queue batches must be an integer 1-{MAX_TX_QUEUE_BATCHES}, got {batches!r}")

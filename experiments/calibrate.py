@@ -669,7 +669,8 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 
 
 def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
-    from experiments.commands import add_config_arguments
+    from common.config import add_config_arguments
+    from core.run.flags import add_run_flags
 
     parser.add_argument("--trials", type=int, default=40, help="random trials after the base trial (default 40)")
     parser.add_argument("--refine", type=int, default=20, help="local refinement trials (default 20)")
@@ -689,7 +690,7 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="identify the controller's SINDYc model on each trial's arm (the shipped model's "
                         "recipe, ~4 s per distinct arm; models in OUT/models) instead of using the shipped one: "
                         "needed when the search changes the arm's mechanics")
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="run length in s (default 60)")
+    add_run_flags(parser, ("duration",))
     parser.add_argument("--workers", type=int, default=MAX_WORKERS, help=f"worker processes, at most {MAX_WORKERS}")
     parser.add_argument("--out", default="runs/calibrate", help="output folder (default runs/calibrate)")
     add_config_arguments(parser)
@@ -703,6 +704,7 @@ def calibrate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from core.run.config import RunConfig, load_run_config
+    from core.run.flags import run_overrides
 
     if args.trials < 0 or args.refine < 0:
         raise ConfigError("--trials and --refine must be >= 0")
@@ -713,9 +715,7 @@ def calibrate(args: argparse.Namespace) -> int:
     for p in space:
         _field_type(RunConfig, p.key)  # an unknown key is an error before any run
     seeds = parse_seeds(args.seeds)
-    base_overrides = list(args.overrides)
-    if args.duration is not None:
-        base_overrides.append(f"protocol.duration_s={float(args.duration)}")
+    base_overrides = run_overrides(args)  # --duration is the alias of protocol.duration_s
     base_config = load_run_config(args.config, base_overrides)
     for p in space:
         # trial 0 is the base config clipped into the box: say so, or a --trials 0 re-measure silently

@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
+from common.config import add_config_arguments
 from common.errors import ConfigError, NumericalError
 from core.run.config import CONFIG_DIR, load_run_config
-from experiments.commands import add_config_arguments
 from experiments.identification import (
     STATE_NAMES,
     IdentificationParams,

@@ -476,7 +476,7 @@ def add_study_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         metavar="S",
-        help=f"run length in s (default 60; {QUICK_DURATION_S:g} with --quick)",
+        help=f"run length in s; alias of protocol.duration_s (default 60; {QUICK_DURATION_S:g} with --quick)",
     )
     parser.add_argument(
         "--out",
@@ -512,10 +512,16 @@ def add_study_arguments(parser: argparse.ArgumentParser) -> None:
 
 def spec_from_args(args: argparse.Namespace) -> StudySpec:
     """The grid the CLI arguments ask for (``--quick`` first, explicit options over it)."""
+    from core.run.config import load_run_config
+    from core.run.flags import run_overrides
+
     quick = bool(getattr(args, "quick", False))
     seeds = args.runs if args.runs is not None else (QUICK_SEEDS if quick else 20)
-    duration = args.duration if args.duration is not None else (QUICK_DURATION_S if quick else 60.0)
-    overrides = (*(QUICK_OVERRIDES if quick else ()), *args.overrides)  # the user's --set wins
+    # --duration is the alias of protocol.duration_s (a flag and a --set of it must agree); --quick's
+    # settings come first, so the user's --set and --duration win over them
+    quick_base = (*QUICK_OVERRIDES, f"protocol.duration_s={QUICK_DURATION_S!r}") if quick else ()
+    overrides = (*quick_base, *run_overrides(args))
+    duration = load_run_config(args.config, overrides).protocol.duration_s
     return StudySpec(
         methods=tuple(args.methods or METHODS),
         gains=tuple(args.gains or GAINS),

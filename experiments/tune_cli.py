@@ -30,18 +30,19 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.config import add_config_arguments, alias_overrides
 from common.errors import ConfigError
 from core.predict.features import METHODS
 from core.predict.smith import PredictorParams
 from core.run.config import RunConfig, check_choice, load_run_config
+from core.run.flags import add_run_flags, flag_settings
 from experiments import tuning
-from experiments.commands import add_config_arguments
 from experiments.recordings import load_recording
 from experiments.tuning import Recording, TuneResult, prequential_xy_rms_mm, with_method
 
@@ -237,7 +238,7 @@ def _sha256(path: Path) -> str:
 # ------------------------------------------------------------------------------------------ CLI
 def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", metavar="RECORDING", help="a trace (.npz) or a bus recording (.mcap)")
-    parser.add_argument("--method", default="ldn3", help=f"one of {', '.join(METHODS)} (default ldn3)")
+    add_run_flags(parser, ("method",))
     parser.add_argument("--budget", type=int, default=None, metavar="N",
                         help="KRLST dictionary size M, fixed during the search (default: the config's)")
     parser.add_argument("--tune-budget", action="store_true", help="let the search vary M as well")
@@ -261,19 +262,21 @@ def tune(args: argparse.Namespace) -> int:
     """The ``softsmith tune`` handler (see the module docstring)."""
     from tqdm import tqdm
 
-    check_choice("method", args.method, METHODS)
     if args.trials < 1:
         raise ConfigError(f"--trials must be >= 1, got {args.trials}")
     if not (args.warmup >= 0 and math.isfinite(args.warmup)):
         raise ConfigError(f"--warmup must be >= 0 s, got {args.warmup}")
-    config = load_run_config(args.config, args.overrides)
-    if args.budget is not None:
-        krlst = replace(config.predictor.krlst, budget=args.budget)
-        config = replace(config, predictor=replace(config.predictor, krlst=krlst))
+    flags = flag_settings(args)
+    if args.budget is not None:  # an alias of predictor.krlst.budget, like the run flags
+        flags[f"--budget {args.budget}"] = {"predictor.krlst.budget": args.budget}
+    config = load_run_config(args.config, alias_overrides(flags, args.overrides))
+    if not config.predictor.enabled:
+        raise ConfigError("softsmith tune tunes a learned predictor: give --method ldn3, hist3 or hist7")
+    method = config.predictor.features.method
     path = Path(args.recording)
     rec = load_recording(path, robot=args.robot, config=config, allow_truncated=args.allow_truncated)
     warmup_ticks = int(round(args.warmup / rec.dt_s))
-    out = Path(args.out) if args.out else Path("runs") / f"tune-{path.stem}-{args.method}.toml"
+    out = Path(args.out) if args.out else Path("runs") / f"tune-{path.stem}-{method}.toml"
     stream = sys.stderr if args.json else sys.stdout
 
     # tqdm decides itself (disable=None): a bar on a terminal, nothing in a log file
@@ -282,7 +285,7 @@ def tune(args: argparse.Namespace) -> int:
             bar.update(done - bar.n)
             bar.set_postfix_str(f"best {best_mm:.3f} mm")
 
-        report = tune_recording(rec, config, method=args.method, trials=args.trials, seed=args.seed,
+        report = tune_recording(rec, config, method=method, trials=args.trials, seed=args.seed,
                                 holdout=args.holdout, warmup_ticks=warmup_ticks, tune_budget=args.tune_budget,
                                 progress=progress)
 
@@ -290,7 +293,7 @@ def tune(args: argparse.Namespace) -> int:
     sources = ["config/default.toml", *map(str, args.config), *(f"--set {o}" for o in args.overrides)]
     f, h = report.first_mm, report.held_out_mm
     header = [
-        f"softsmith tune: predictor settings for method {args.method}, tuned offline (paper Sec. IV, first stage)",
+        f"softsmith tune: predictor settings for method {method}, tuned offline (paper Sec. IV, first stage)",
         f"recording: {path.resolve()} (sha256 {_sha256(path)[:16]}, {n} ticks = {n * rec.dt_s:g} s, "
         f"dt {rec.dt_s:g} s, delay {rec.delay_ticks} ticks)",
         f"tuned on ticks 0..{report.first_ticks - 1}, evaluated on ticks {report.first_ticks}..{n - 1}; "
@@ -299,18 +302,18 @@ def tune(args: argparse.Namespace) -> int:
         f"started from: {', '.join(sources)}",
         f"prequential XY RMS (mm): tuning part start {f['start']:.3f} -> tuned {f['tuned']:.3f} (No-Pred "
         f"{f['no_pred']:.3f}); held-out start {h['start']:.3f} -> tuned {h['tuned']:.3f} (No-Pred {h['no_pred']:.3f})",
-        f"written {time.strftime('%Y-%m-%d %H:%M:%S')}; use: softsmith experiment --method {args.method} --config "
+        f"written {time.strftime('%Y-%m-%d %H:%M:%S')}; use: softsmith experiment --method {method} --config "
         f"{out.name}",
     ]
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(fragment_toml(report.result.best, header), encoding="utf-8")
     png = plot_trials(report, out.with_suffix(".png"),
-                      f"softsmith tune {args.method}: prequential XY RMS of {len(report.result.trials)} settings "
+                      f"softsmith tune {method}: prequential XY RMS of {len(report.result.trials)} settings "
                       f"on the tuning part of {path.name}")
     csv_path = write_trials_csv(report.result.trials, out.with_name(out.stem + "-trials.csv"))
     summary = {
         "recording": str(path),
-        "method": args.method,
+        "method": method,
         "trials": args.trials,
         "seed": args.seed,
         "warmup_ticks": warmup_ticks,

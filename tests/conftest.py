@@ -7,8 +7,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from deploy.launcher import free_port
 from deploy.router import run_router
+from deploy.stack import free_port
 
 ROUTER_DEADLINE_S = 10.0
 

@@ -24,7 +24,7 @@ from common.bus.config import zenoh_config_entries
 from common.bus.zenoh_bus import ZenohBus
 from common.errors import ConfigError
 from common.topics import Topics
-from deploy.launcher import free_port, stack_zenoh_config
+from deploy.stack import free_port, stack_zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPOSE = ROOT / "docker-compose.yml"

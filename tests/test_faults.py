@@ -5,7 +5,7 @@ messages on every topic - nothing raises, each rejection is counted exactly (ora
 on each payload the service consumes), and the service still does its job afterwards. The decoders
 themselves are property-tested on random and mutated bytes in ``tests/test_messages.py``.
 
-Slow part (``-m slow``; subprocesses through ``deploy.launcher.Stack`` on loopback): kill -9 the
+Slow part (``-m slow``; subprocesses through ``deploy.stack.Stack`` on loopback): kill -9 the
 predictor mid-run (the controller falls back within the tick; a restarted predictor resumes from its
 snapshot and its corrections are taken again), kill the controller (the sim's servo watchdog holds, then
 parks the servos), kill and restart the router (everything reconnects, the run goes on), pause the pose
@@ -273,7 +273,7 @@ class LiveStack:
     def __init__(self, tmp: Path, *, recorder: bool = False, duration_s: float = 600.0):
         from common.bus import BusConfig
         from common.bus.zenoh_bus import ZenohBus
-        from deploy.launcher import Stack, free_port, wait_port
+        from deploy.stack import Stack, free_port, wait_port
 
         self.port = free_port()
         self.stack = Stack(tmp, self.port, "live")

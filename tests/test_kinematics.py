@@ -122,7 +122,7 @@ def test_module_eval_derivatives_match_finite_differences():
         dR = np.zeros((4, 4, 3, 3))
         ddP = np.zeros((4, 3))
         ddR = np.zeros((4, 3, 3))
-        kin._module_eval(q[0], q[1], q[2], v[0], v[1], v[2], L0, D, 0.5, kin._C1_SERIES, kin._C2_SERIES, 2,
+        kin.module_eval(q[0], q[1], q[2], v[0], v[1], v[2], L0, D, 0.5, kin.C1_SERIES, kin.C2_SERIES, 2,
                          P, R, dP, dR, ddP, ddR)
         T = kin.module_transform(q, L0, D, 0.5)
         np.testing.assert_allclose(P[2], T[:3, 3], atol=1e-16)

@@ -25,7 +25,6 @@ from common.bus import ENV_CONFIG_FILE, ENV_CONNECT, BusConfig, check_endpoint
 from common.bus.zenoh_bus import ZenohBus, zenoh_config
 from common.errors import BusError, ConfigError
 from common.topics import Topics
-from deploy.launcher import free_port
 from deploy.security import (
     PROTECTED_STREAMS,
     SERVICE_NAMES,
@@ -38,6 +37,7 @@ from deploy.security import (
     secure_bus_config,
     write_config,
 )
+from deploy.stack import free_port
 
 ROBOT = "sec0"
 T = Topics(ROBOT)
@@ -261,7 +261,7 @@ def test_a_secured_stack_runs_in_subprocesses_and_ignores_an_intruder(tmp_path):
     'viz' session floods servos/command meanwhile. Every applied goal must be the controller's command
     of that tick (the intruder's goal, the lower limit everywhere, never gets through)."""
     from core.run.config import load_run_config
-    from deploy.launcher import Stack, wait_port
+    from deploy.stack import Stack, wait_port
 
     robot = "secstack"
     topics = Topics(robot)

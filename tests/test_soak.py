@@ -1,6 +1,6 @@
 """Soak: ``softsmith up`` for 10 minutes of real time (router, sim, predictor, controller, recorder, viz).
 
-The stack runs with the launcher's transport settings (``deploy.launcher.stack_zenoh_config``: 16
+The stack runs with the launcher's transport settings (``deploy.stack.stack_zenoh_config``: 16
 transmission batches per priority instead of Zenoh's 2), and the viewer without the RRD footer whose
 chunk manifest grew it by ~8 MB/min (``services.viz.service``).
 

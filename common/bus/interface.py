@@ -117,7 +117,7 @@ class QueryError(BusError):
 
 
 class Bus(ABC):
-    """One session on the bus. See the module docstring for the semantics."""
+    """One session on the bus; its semantics are in the docstring of :mod:`common.bus`."""
 
     @abstractmethod
     def publisher(self, key: str, *, express: bool = False) -> Publisher:
@@ -126,7 +126,7 @@ class Bus(ABC):
     @abstractmethod
     def latest(self, key: str, *, wake: bool = True) -> Latest:
         """Subscribe to ``key`` keeping only the newest sample; ``wake``: a sample ends
-        :meth:`wait_activity` (see the module docstring)."""
+        :meth:`wait_activity` (see :mod:`common.bus`)."""
 
     @abstractmethod
     def queue(self, key: str, capacity: int, *, wake: bool = True) -> Queue:
@@ -171,7 +171,7 @@ class Bus(ABC):
         return fired
 
     def set_arrival_handler(self, handler: Callable[[], bool] | None) -> None:
-        """Install (or with None remove) the arrival handler (module docstring); ZenohBus calls it."""
+        """Install (or with None remove) the arrival handler (:mod:`common.bus`); ZenohBus calls it."""
         self._arrival_handler = handler
 
     @abstractmethod

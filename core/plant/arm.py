@@ -167,13 +167,13 @@ def _mass_points(q, qd, length0, radius, sensor_offset, c1s, c2s, P, R, dP, dR, 
     3 = module 2 at s = 1. A point p1 + R1 s(q2) has J = [dp1 + dR1 s | R1 ds] and
     h = ddp1 + ddR1 s + 2 dR1[v] ds[v] + R1 dds (v: derivative along q_dot).
     """
-    kin._module_eval(q[0], q[1], q[2], qd[0], qd[1], qd[2], length0, radius, 0.5, c1s, c2s, 0,
+    kin.module_eval(q[0], q[1], q[2], qd[0], qd[1], qd[2], length0, radius, 0.5, c1s, c2s, 0,
                      P, R, dP, dR, ddP, ddR)
-    kin._module_eval(q[0], q[1], q[2], qd[0], qd[1], qd[2], length0, radius, 1.0, c1s, c2s, 1,
+    kin.module_eval(q[0], q[1], q[2], qd[0], qd[1], qd[2], length0, radius, 1.0, c1s, c2s, 1,
                      P, R, dP, dR, ddP, ddR)
-    kin._module_eval(q[3], q[4], q[5], qd[3], qd[4], qd[5], length0, radius, 0.5, c1s, c2s, 2,
+    kin.module_eval(q[3], q[4], q[5], qd[3], qd[4], qd[5], length0, radius, 0.5, c1s, c2s, 2,
                      P, R, dP, dR, ddP, ddR)
-    kin._module_eval(q[3], q[4], q[5], qd[3], qd[4], qd[5], length0, radius, 1.0, c1s, c2s, 3,
+    kin.module_eval(q[3], q[4], q[5], qd[3], qd[4], qd[5], length0, radius, 1.0, c1s, c2s, 3,
                      P, R, dP, dR, ddP, ddR)
     # point 0: module-1 midpoint, depends on q1 only
     for i in range(3):
@@ -297,10 +297,10 @@ def _measure(true_pose, position_noise, angle_noise, out):
     """Measured pose: p + noise; R_meas = exp([angle_noise]x) R_true, as a rotation vector."""
     Rt = np.empty((3, 3))
     Rn = np.empty((3, 3))
-    kin._rotvec_to_matrix(true_pose[3:6], Rt)
-    kin._rotvec_to_matrix(angle_noise, Rn)
+    kin.rotvec_to_matrix_kernel(true_pose[3:6], Rt)
+    kin.rotvec_to_matrix_kernel(angle_noise, Rn)
     rv = np.empty(3)
-    kin._matrix_to_rotvec(Rn @ Rt, rv)
+    kin.matrix_to_rotvec_kernel(Rn @ Rt, rv)
     for i in range(3):
         out[i] = true_pose[i] + position_noise[i]
         out[3 + i] = rv[i]
@@ -389,7 +389,7 @@ def _tick(command, applied, fifo, fifo_index, q, qd, servo, wind_state, z, drift
         return -1
     for i in range(3):
         drift[i] += scal[8] * z[6 + i]
-    kin._tip_pose(q, scal[3], scal[4], scal[5], base_R, base_p, c1s, c2s, true_pose)
+    kin.tip_pose_kernel(q, scal[3], scal[4], scal[5], base_R, base_p, c1s, c2s, true_pose)
     _measure(true_pose, drift + scal[9] * z[9:12], scal[10] * z[12:15], pose)
     return (fifo_index + 1) % n_fifo
 
@@ -570,7 +570,7 @@ class Arm:
         index = _tick(u, applied, self._fifo, self._fifo_index, self._q, self._qd, self._servo, self._wind, z,
                       self._drift_m,
                       self.params.substeps, self._scal, self._vec6, self._mats, self._masses, self._g_base,
-                      self._base_R, self._base_p, kin._C1_SERIES, kin._C2_SERIES, self._tension, true_pose, pose)
+                      self._base_R, self._base_p, kin.C1_SERIES, kin.C2_SERIES, self._tension, true_pose, pose)
         if index < 0:
             raise NumericalError(f"arm state became non-finite at tick {self.tick}")
         self._fifo_index = index
@@ -605,8 +605,8 @@ class Arm:
     def set_configuration(self, q: np.ndarray, q_dot: np.ndarray | None = None) -> None:
         """Place the arm at configuration q (m) with velocity q_dot (m/s, default 0); servos, FIFO,
         noise and tick are unchanged (for free-response studies and tests)."""
-        qv = kin._vector(q, 6, "q")
-        qdv = np.zeros(6) if q_dot is None else kin._vector(q_dot, 6, "q_dot")
+        qv = kin.as_vector(q, 6, "q")
+        qdv = np.zeros(6) if q_dot is None else kin.as_vector(q_dot, 6, "q_dot")
         self._q[:] = qv
         self._qd[:] = qdv
 
@@ -618,8 +618,8 @@ class Arm:
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q) = m_floor I + sum_j m_j J_j^T J_j (6x6)."""
         work = _make_work()
-        qv = kin._vector(q, 6, "q")
-        _mass_points(qv, np.zeros(6), self._geo[0], self._geo[1], self._geo[2], kin._C1_SERIES, kin._C2_SERIES,
+        qv = kin.as_vector(q, 6, "q")
+        _mass_points(qv, np.zeros(6), self._geo[0], self._geo[1], self._geo[2], kin.C1_SERIES, kin.C2_SERIES,
                      *work[:9])
         M = np.empty((6, 6))
         _mass_matrix(work[7], self._masses, self._geo[3], M)
@@ -627,13 +627,13 @@ class Arm:
 
     def cable_tensions_n(self, q: np.ndarray, wind_rad: np.ndarray) -> np.ndarray:
         """Static cable tensions T_i = k_c max(0, path_i(q) - l_i0 + r_p u_i) at q with servos at u (N)."""
-        stretch = (self._path0 + self._A @ kin._vector(q, 6, "q") - self._free0
-                   + self._rp * kin._vector(wind_rad, 6, "wind_rad"))
+        stretch = (self._path0 + self._A @ kin.as_vector(q, 6, "q") - self._free0
+                   + self._rp * kin.as_vector(wind_rad, 6, "wind_rad"))
         return self._kc * np.maximum(stretch, 0.0)
 
     def potential_j(self, q: np.ndarray, wind_rad: np.ndarray) -> float:
         """Elastic + gravity + cable potential energy at q with the servos at ``wind_rad`` (J)."""
-        return self._static(kin._vector(q, 6, "q"), kin._vector(wind_rad, 6, "wind_rad"), fixed=False)[0]
+        return self._static(kin.as_vector(q, 6, "q"), kin.as_vector(wind_rad, 6, "wind_rad"), fixed=False)[0]
 
     def energy_j(self) -> float:
         """Total mechanical energy 1/2 q_dot^T M q_dot + V(q; servo) of the current state (J)."""
@@ -645,13 +645,13 @@ class Arm:
 
         Uses this run's realised parameters (``params`` is unused); no delay, no servo lag, no noise.
         """
-        xv = kin._vector(x, 12, "x")
-        uv = kin._vector(u, 6, "u")
+        xv = kin.as_vector(x, 12, "x")
+        uv = kin.as_vector(u, 6, "u")
         qdd = np.zeros(6)
         T = np.zeros(6)
         _accelerations(xv[:6].copy(), xv[6:].copy(), uv, np.zeros(6), self._geo, self._masses, self._g_base,
                        self._k_diag, self._D, self._A, self._path0, self._free0, self._rp, self._kc, self._cc,
-                       kin._C1_SERIES, kin._C2_SERIES, _make_work(), qdd, T)
+                       kin.C1_SERIES, kin.C2_SERIES, _make_work(), qdd, T)
         return np.concatenate([xv[6:], qdd])
 
     def static_configuration(self, command_rad: np.ndarray, q_guess: np.ndarray | None = None) -> np.ndarray:
@@ -659,9 +659,9 @@ class Arm:
 
         Minimises V(q; u) by damped Newton from ``q_guess`` (default: the rest state).
         """
-        u = kin._vector(command_rad, 6, "command_rad")
+        u = kin.as_vector(command_rad, 6, "command_rad")
         u = np.clip(u, self.servo_lower_rad, self.servo_upper_rad)
-        q0 = self.q_rest if q_guess is None else kin._vector(q_guess, 6, "q_guess")
+        q0 = self.q_rest if q_guess is None else kin.as_vector(q_guess, 6, "q_guess")
         return self._newton_static(q0, u, fixed=False)
 
     def static_pose(self, command_rad: np.ndarray, q_guess: np.ndarray | None = None) -> np.ndarray:
@@ -677,8 +677,8 @@ class Arm:
 
     def _true_pose(self) -> np.ndarray:
         out = np.empty(6)
-        kin._tip_pose(self._q, self._geo[0], self._geo[1], self._geo[2], self._base_R, self._base_p,
-                      kin._C1_SERIES, kin._C2_SERIES, out)
+        kin.tip_pose_kernel(self._q, self._geo[0], self._geo[1], self._geo[2], self._base_R, self._base_p,
+                      kin.C1_SERIES, kin.C2_SERIES, out)
         out.flags.writeable = False
         return out
 
@@ -692,8 +692,8 @@ class Arm:
     def _static(self, q: np.ndarray, wind: np.ndarray, fixed: bool) -> tuple[float, np.ndarray]:
         grad = np.empty(6)
         V = _static_terms(q, wind, self._geo, self._masses, self._g_base, self._k_diag, self._A, self._path0,
-                          self._free0, self._rp, self._kc, self._pretension, fixed, kin._C1_SERIES,
-                          kin._C2_SERIES, grad)
+                          self._free0, self._rp, self._kc, self._pretension, fixed, kin.C1_SERIES,
+                          kin.C2_SERIES, grad)
         return V, grad
 
     def _static_hessian(self, q: np.ndarray, wind: np.ndarray, fixed: bool = False) -> np.ndarray:

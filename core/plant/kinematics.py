@@ -50,7 +50,7 @@ def _series_tables(n: int) -> tuple[np.ndarray, ...]:
     return c1, c2
 
 
-_C1_SERIES, _C2_SERIES = _series_tables(_N_SERIES)
+C1_SERIES, C2_SERIES = _series_tables(_N_SERIES)
 
 
 @njit(cache=True)
@@ -176,7 +176,7 @@ def _pcc_jet(a, b, length, wa, wb, wl, co, e, k, dP, dR, ddP, ddR, second):
 
 
 @njit(cache=True)
-def _module_eval(dx, dy, dl, vx, vy, vl, length0, radius, fraction, c1s, c2s, e, P, R, dP, dR, ddP, ddR):
+def module_eval(dx, dy, dl, vx, vy, vl, length0, radius, fraction, c1s, c2s, e, P, R, dP, dR, ddP, ddR):
     """Point at arc ``fraction`` of one module with q = (dx, dy, dl), q_dot = (vx, vy, vl), written to
     slot e: P[e], R[e]; the 3 partials wrt (dx, dy, dL) in dP[e, 0:3], dR[e, 0:3]; the derivative
     along the velocity in dP[e, 3], dR[e, 3]; the second derivative along the velocity (d/dt of
@@ -220,7 +220,7 @@ def _module_point(qm, length0, radius, fraction, c1s, c2s, p, R):
 
 
 @njit(cache=True)
-def _rotvec_to_matrix(rv, R):
+def rotvec_to_matrix_kernel(rv, R):
     """R = exp([rv]x) = I + c2 [rv]x + c1 [rv]x^2 (Rodrigues, same c1, c2 as PCC, series near 0)."""
     t = rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2]
     if t < 1e-4:
@@ -243,7 +243,7 @@ def _rotvec_to_matrix(rv, R):
 
 
 @njit(cache=True)
-def _matrix_to_rotvec(R, out):
+def matrix_to_rotvec_kernel(R, out):
     """Rotation vector of R via its unit quaternion (Shepperd's branch choice, w >= 0):
     angle = 2 atan2(|v|, w), rv = angle v / |v| (rv = 2 v / w when |v| is tiny)."""
     tr = R[0, 0] + R[1, 1] + R[2, 2]
@@ -284,7 +284,7 @@ def _matrix_to_rotvec(R, out):
 
 
 @njit(cache=True)
-def _tip_pose(q, length0, radius, sensor_offset, base_R, base_p, c1s, c2s, out):
+def tip_pose_kernel(q, length0, radius, sensor_offset, base_R, base_p, c1s, c2s, out):
     """Write the world tip pose [p (3), rotvec (3)] of T_base T_1(q1) T_2(q2) T_sensor into ``out``.
 
     p = p_b + R_b (p1 + R1 (p2 + R2 e_z offset)), R = R_b R1 R2 R_b^T.
@@ -303,7 +303,7 @@ def _tip_pose(q, length0, radius, sensor_offset, base_R, base_p, c1s, c2s, out):
     out[1] = pw[1]
     out[2] = pw[2]
     rv = np.empty(3)
-    _matrix_to_rotvec(Rw, rv)
+    matrix_to_rotvec_kernel(Rw, rv)
     out[3] = rv[0]
     out[4] = rv[1]
     out[5] = rv[2]
@@ -313,7 +313,7 @@ def _tip_pose(q, length0, radius, sensor_offset, base_R, base_p, c1s, c2s, out):
 # Public numpy API
 
 
-def _vector(x: object, n: int, name: str) -> np.ndarray:
+def as_vector(x: object, n: int, name: str) -> np.ndarray:
     """``x`` as a float array of shape (n,), or InputError (wrong shape, not numbers, NaN/Inf)."""
     try:
         arr = np.array(x, dtype=float)  # a copy: callers may keep it
@@ -328,7 +328,7 @@ def _vector(x: object, n: int, name: str) -> np.ndarray:
 
 def pcc_coefficients(theta_sq: float) -> tuple[float, float]:
     """(c1, c2) = ((1 - cos th)/th^2, sin(th)/th) at th^2 = ``theta_sq`` (series for small th)."""
-    co = _pcc_coeffs(float(theta_sq), _C1_SERIES, _C2_SERIES)
+    co = _pcc_coeffs(float(theta_sq), C1_SERIES, C2_SERIES)
     return co[0], co[3]
 
 
@@ -338,10 +338,10 @@ def module_transform(q_module: np.ndarray, length0_m: float, radius_m: float, fr
 
     Evaluates the PCC map (module docstring) at (fraction dx, fraction dy, fraction (L0 + dL)).
     """
-    qm = _vector(q_module, 3, "q_module")
+    qm = as_vector(q_module, 3, "q_module")
     p = np.empty(3)
     R = np.empty((3, 3))
-    _module_point(qm, float(length0_m), float(radius_m), float(fraction), _C1_SERIES, _C2_SERIES, p, R)
+    _module_point(qm, float(length0_m), float(radius_m), float(fraction), C1_SERIES, C2_SERIES, p, R)
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = p
@@ -350,7 +350,7 @@ def module_transform(q_module: np.ndarray, length0_m: float, radius_m: float, fr
 
 def module_cable_lengths_m(q_module: np.ndarray, length0_m: float) -> np.ndarray:
     """l_i = L0 + dL - dx cos(s_i) - dy sin(s_i) for the three cables of one module."""
-    dx, dy, dl = _vector(q_module, 3, "q_module")
+    dx, dy, dl = as_vector(q_module, 3, "q_module")
     return length0_m + dl - dx * np.cos(CABLE_AZIMUTHS_RAD) - dy * np.sin(CABLE_AZIMUTHS_RAD)
 
 
@@ -369,7 +369,7 @@ def actuation_matrix() -> np.ndarray:
 
 def cable_paths_m(q: np.ndarray, length0_m: float) -> np.ndarray:
     """Path length of the six cables: module-1 cables l(q1); module-2 cables l(q1) + l(q2)."""
-    qv = _vector(q, 6, "q")
+    qv = as_vector(q, 6, "q")
     path0 = np.concatenate([np.full(3, length0_m), np.full(3, 2.0 * length0_m)])
     return path0 + actuation_matrix() @ qv
 
@@ -378,7 +378,7 @@ def base_transform(mount_position_m: np.ndarray, mount_rotvec_rad: np.ndarray) -
     """T_base from the mount position and rotation vector (the default mount hangs along -z)."""
     T = np.eye(4)
     T[:3, :3] = rotvec_to_matrix(mount_rotvec_rad)
-    T[:3, 3] = _vector(mount_position_m, 3, "mount_position_m")
+    T[:3, 3] = as_vector(mount_position_m, 3, "mount_position_m")
     return T
 
 
@@ -393,7 +393,7 @@ def sensor_transform(sensor_offset_m: float, base_T: np.ndarray) -> np.ndarray:
 def tip_transform(q: np.ndarray, length0_m: float, radius_m: float, sensor_offset_m: float,
                   base_T: np.ndarray | None = None) -> np.ndarray:
     """T_tip = T_base T_1(q1) T_2(q2) T_sensor (world frame, 4x4)."""
-    qv = _vector(q, 6, "q")
+    qv = as_vector(q, 6, "q")
     Tb = np.eye(4) if base_T is None else np.asarray(base_T, dtype=float)
     return (Tb @ module_transform(qv[0:3], length0_m, radius_m) @ module_transform(qv[3:6], length0_m, radius_m)
             @ sensor_transform(sensor_offset_m, Tb))
@@ -408,11 +408,11 @@ def transform_to_pose(T: np.ndarray) -> np.ndarray:
 def tip_pose(q: np.ndarray, length0_m: float, radius_m: float, sensor_offset_m: float,
              base_T: np.ndarray | None = None) -> np.ndarray:
     """World tip pose [position_m, rotvec_rad] (6,) of configuration q (the arm's hot-path kernel)."""
-    qv = _vector(q, 6, "q")
+    qv = as_vector(q, 6, "q")
     Tb = np.eye(4) if base_T is None else np.asarray(base_T, dtype=float)
     out = np.empty(6)
-    _tip_pose(qv, float(length0_m), float(radius_m), float(sensor_offset_m), np.ascontiguousarray(Tb[:3, :3]),
-              np.ascontiguousarray(Tb[:3, 3]), _C1_SERIES, _C2_SERIES, out)
+    tip_pose_kernel(qv, float(length0_m), float(radius_m), float(sensor_offset_m), np.ascontiguousarray(Tb[:3, :3]),
+              np.ascontiguousarray(Tb[:3, 3]), C1_SERIES, C2_SERIES, out)
     return out
 
 
@@ -420,7 +420,7 @@ def backbone_points_m(q: np.ndarray, length0_m: float, radius_m: float, points_p
                       base_T: np.ndarray | None = None) -> np.ndarray:
     """(2n+1, 3) backbone points in the world frame: the base, then n points per module at arc
     fractions j/n, j = 1..n (module 2 composed after T_1(q1))."""
-    qv = _vector(q, 6, "q")
+    qv = as_vector(q, 6, "q")
     n = int(points_per_module)
     if n < 1:
         raise InputError(f"points_per_module must be >= 1, got {points_per_module}")
@@ -431,23 +431,23 @@ def backbone_points_m(q: np.ndarray, length0_m: float, radius_m: float, points_p
     p, R = np.empty(3), np.empty((3, 3))
     # the PCC kernel directly (module_transform re-validates and builds a 4x4 per point: 5x slower,
     # and the sim publishes this shape on the tick's hot path)
-    _module_point(q1, L0, r, 1.0, _C1_SERIES, _C2_SERIES, p, R)
+    _module_point(q1, L0, r, 1.0, C1_SERIES, C2_SERIES, p, R)
     R1, p1 = Rb @ R, Rb @ p + pb  # T_base T_1(q1)
     out = np.empty((2 * n + 1, 3))
     out[0] = pb
     for j in range(1, n + 1):
-        _module_point(q1, L0, r, j / n, _C1_SERIES, _C2_SERIES, p, R)
+        _module_point(q1, L0, r, j / n, C1_SERIES, C2_SERIES, p, R)
         out[j] = Rb @ p + pb
-        _module_point(q2, L0, r, j / n, _C1_SERIES, _C2_SERIES, p, R)
+        _module_point(q2, L0, r, j / n, C1_SERIES, C2_SERIES, p, R)
         out[n + j] = R1 @ p + p1
     return out
 
 
 def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     """exp([rotvec]x), 3x3 (Rodrigues)."""
-    rv = _vector(rotvec, 3, "rotvec")
+    rv = as_vector(rotvec, 3, "rotvec")
     R = np.empty((3, 3))
-    _rotvec_to_matrix(rv, R)
+    rotvec_to_matrix_kernel(rv, R)
     return R
 
 
@@ -459,5 +459,5 @@ def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(M)):
         raise InputError("rotation matrix must be finite")
     out = np.empty(3)
-    _matrix_to_rotvec(M, out)
+    matrix_to_rotvec_kernel(M, out)
     return out

@@ -15,7 +15,7 @@ Where a message could be lost on its way here: not in the recorder's FIFO (65 53
 not drop), but in a sender's transmission queue - the publisher's, or the router's towards the recorder -
 which drops a sample (``CongestionControl.DROP``) when it has no free batch for 1 ms. ``softsmith up``
 runs every process with 16 batches per priority instead of Zenoh's 2 for that reason
-(``deploy.launcher.TX_QUEUE_BATCHES``; docs/lab-deployment.md has the measurements).
+(``deploy.stack.TX_QUEUE_BATCHES``; docs/lab-deployment.md has the measurements).
 
 Replay publishes the messages in order on their own key expressions, paced by
 their log times divided by ``--speed`` (0 = as fast as possible).
