@@ -512,16 +512,18 @@ def add_study_arguments(parser: argparse.ArgumentParser) -> None:
 
 def spec_from_args(args: argparse.Namespace) -> StudySpec:
     """The grid the CLI arguments ask for (``--quick`` first, explicit options over it)."""
-    from core.run.config import load_run_config
+    from common.config import parse_override
     from core.run.flags import run_overrides
 
     quick = bool(getattr(args, "quick", False))
     seeds = args.runs if args.runs is not None else (QUICK_SEEDS if quick else 20)
-    # --duration is the alias of protocol.duration_s (a flag and a --set of it must agree); --quick's
-    # settings come first, so the user's --set and --duration win over them
-    quick_base = (*QUICK_OVERRIDES, f"protocol.duration_s={QUICK_DURATION_S!r}") if quick else ()
-    overrides = (*quick_base, *run_overrides(args))
-    duration = load_run_config(args.config, overrides).protocol.duration_s
+    # The run length: --duration, the alias of protocol.duration_s (a flag and a --set of it must agree),
+    # else the last --set of that key, else the study's default (60 s; 24 s with --quick).
+    overrides = run_overrides(args)
+    set_durations = [value for parts, value in map(parse_override, overrides) if parts == ["protocol", "duration_s"]]
+    duration = set_durations[-1] if set_durations else (QUICK_DURATION_S if quick else 60.0)
+    overrides = [o for o in overrides if parse_override(o)[0] != ["protocol", "duration_s"]]
+    overrides = (*(QUICK_OVERRIDES if quick else ()), *overrides)  # the user's --set wins over --quick
     return StudySpec(
         methods=tuple(args.methods or METHODS),
         gains=tuple(args.gains or GAINS),

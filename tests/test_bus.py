@@ -64,6 +64,21 @@ def eventually(fn: Callable[[], object], timeout_s: float = DEADLINE_S) -> objec
         time.sleep(POLL_MAX_S)
 
 
+def drain_until_quiet(queue, *, last: bytes, quiet_s: float = 0.5) -> list[int]:
+    """Drain ``queue`` until ``last`` arrived, or nothing new came for ``quiet_s`` (a dropped last sample),
+    within the deadline; the payloads as ints, in arrival order."""
+    got: list[bytes] = []
+    deadline = time.monotonic() + DEADLINE_S
+    heard = time.monotonic()
+    while time.monotonic() < deadline and not (got and got[-1] == last) and time.monotonic() - heard < quiet_s:
+        new = [p for _, p in queue.drain()]
+        if new:
+            got += new
+            heard = time.monotonic()
+        time.sleep(POLL_MAX_S)
+    return [int(v) for v in got]
+
+
 def warm_up(pub, receive: Callable[[], object]) -> None:
     """Put probes until one arrives. ``wait_matched`` says a subscriber exists, but samples sent in
     the first moments after a fresh declaration were seen lost (Zenoh routes still settling)."""
@@ -194,14 +209,13 @@ def test_latest_returns_the_newest(new_bus):
     assert eventually(latest.take) == b"probe"  # clear the probe from the ring as well
     for i in range(100):
         pub.put(str(i).encode())
-    got: list[bytes] = []
-    eventually(lambda: got.extend(p for _, p in everything.drain()) or (bool(got) and got[-1] == b"99"))
-    # in order; a burst may lose samples on a loaded machine (streams use CongestionControl.DROP)
-    values = [int(v) for v in got]
-    assert values == sorted(set(values)) and values[-1] == 99
+    values = drain_until_quiet(everything, last=b"99")
+    # in order; a burst may lose samples on a loaded machine (streams use CongestionControl.DROP), the last
+    # one too - a sample dropped at the sender reaches neither subscriber, so "newest" is the queue's last
+    assert values == sorted(set(values)) and len(values) >= 50, values
     seen: list[int] = []
-    eventually(lambda: (v := latest.take()) is not None and seen.append(int(v)) is None and seen[-1] == 99)
-    assert seen[-1] == 99 and seen == sorted(seen) and len(seen) <= 2  # a ring of one, not a queue
+    eventually(lambda: (v := latest.take()) is not None and seen.append(int(v)) is None and seen[-1] == values[-1])
+    assert seen[-1] == values[-1] and seen == sorted(seen) and len(seen) <= 2  # a ring of one, not a queue
     assert latest.take() is None
 
 

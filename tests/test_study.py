@@ -337,6 +337,10 @@ def test_quick_shortens_the_protocol_and_explicit_options_win():
     assert len(spec.methods) == 4 and len(spec.gains) == 3
     spec = spec_from_args(_args(["--quick", "--runs", "3", "--duration", "30", "--gains", "high"]))
     assert spec.seed_list == (0, 1, 2) and spec.duration_s == 30.0 and spec.gains == ("high",)
+    # --duration is the alias of protocol.duration_s: a --set of the key alone sets the length, both must agree
+    assert spec_from_args(_args(["--set", "protocol.duration_s=12"])).duration_s == 12.0
+    with pytest.raises(ConfigError, match="--duration 30"):
+        spec_from_args(_args(["--duration", "30", "--set", "protocol.duration_s=12"]))
     full = spec_from_args(_args([]))
     assert full.n_runs() == 240 and full.overrides == ()
     with pytest.raises(SystemExit):

@@ -143,8 +143,11 @@ def test_bad_arguments_end_with_one_line(recording, tmp_path, capsys):
     out = tmp_path / "x.toml"
     assert main(["tune", str(recording), "--holdout", "0.9", "--trials", "2", "--out", str(out)]) == 2
     assert "the tuning part has 150 ticks" in capsys.readouterr().err
-    assert main(["tune", str(recording), "--method", "ldn9", "--out", str(out)]) == 2
-    assert "unknown method 'ldn9'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # refused when the arguments are read, before any work
+        main(["tune", str(recording), "--method", "ldn9", "--out", str(out)])
+    assert exc.value.code == 2 and "invalid choice: 'ldn9'" in capsys.readouterr().err
+    assert main(["tune", str(recording), "--method", "baseline", "--out", str(out)]) == 2
+    assert "tunes a learned predictor" in capsys.readouterr().err
     assert main(["tune", str(recording), "--budget", "0", "--out", str(out)]) == 2
     assert "krlst.budget" in capsys.readouterr().err
     assert not out.exists()
