@@ -213,20 +213,6 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: {exc}") from exc
 
 
-def load(
-    cls: type[T],
-    paths: Iterable[str | Path] = (),
-    overrides: Iterable[str] = (),
-    base: Mapping[str, Any] | None = None,
-) -> T:
-    """Load ``cls`` from ``base``, then each TOML file in order, then the ``--set`` overrides."""
-    data: dict[str, Any] = _deepcopy(base or {})
-    for p in paths:
-        data = merge(data, read_toml(p))
-    data = apply_overrides(data, overrides)
-    return build(cls, data)
-
-
 def read_tables(
     paths: Iterable[str | Path] = (), overrides: Iterable[str] = (), *, defaults: bool = True
 ) -> dict[str, Any]:

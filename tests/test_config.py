@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from common.config import apply_overrides, build, load, parse_override, to_dict
+from common.config import apply_overrides, build, parse_override, read_tables, to_dict
 from common.errors import ConfigError
 
 
@@ -69,16 +69,21 @@ def test_overrides_parse_as_toml():
     assert build(Outer, data) == Outer(Inner(4.0), 7)
 
 
-def test_load_merges_files_then_overrides(tmp_path):
+def test_read_tables_merges_the_defaults_the_files_then_the_overrides(tmp_path):
     f1 = tmp_path / "a.toml"
-    f1.write_text("count = 4\n[inner]\ngain = 2.0\n")
+    f1.write_text("[protocol]\nduration_s = 4.0\n[arm]\nsubsteps = 30\n")
     f2 = tmp_path / "b.toml"
-    f2.write_text("[inner]\nname = 'b'\n")
-    cfg = load(Outer, [f1, f2], ["inner.gain=3"])
-    assert cfg == Outer(Inner(3.0, name="b"), 4)
+    f2.write_text("[arm]\nservo_tau_s = 0.04\n")
+    tables = read_tables([f1, f2], ["arm.substeps=40"])
+    assert tables["protocol"] == {"duration_s": 4.0}
+    assert tables["arm"]["substeps"] == 40 and tables["arm"]["servo_tau_s"] == 0.04
+    assert tables["arm"]["backlash_rad"] == read_tables()["arm"]["backlash_rad"]  # config/default.toml first
+    assert read_tables(defaults=False) == {}
     with pytest.raises(ConfigError, match="not found"):
-        load(Outer, [tmp_path / "missing.toml"])
+        read_tables([tmp_path / "missing.toml"])
     bad = tmp_path / "bad.toml"
     bad.write_text("count = = 3")
     with pytest.raises(ConfigError, match="bad.toml"):
-        load(Outer, [bad])
+        read_tables([bad])
+    with pytest.raises(ConfigError, match="unknown config table\\(s\\) count"):
+        read_tables([], ["count=3"])

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, TypeVar
 
+from common import config as cfg
 from common.config import alias_overrides
 from core.control.trajectories import TRAJECTORY_NAMES
-from core.run.config import GAIN_CHOICES, METHOD_CHOICES, gain_settings, method_settings
+from core.run.config import GAIN_CHOICES, METHOD_CHOICES, RunConfig, gain_settings, method_settings, run_config
+
+T = TypeVar("T")
 
 FLAGS = ("method", "gain", "trajectory", "duration")
 
@@ -60,3 +63,10 @@ def flag_settings(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
 def run_overrides(args: argparse.Namespace) -> list[str]:
     """``args.overrides`` (the ``--set`` values) followed by what the given run flags stand for."""
     return alias_overrides(flag_settings(args), getattr(args, "overrides", []))
+
+
+def load_run_and_table(args: argparse.Namespace, name: str, cls: type[T]) -> tuple[RunConfig, T]:
+    """What a run service reads: the run config and its own table ``name``, from one read of ``--config``,
+    ``--set`` and the run flags in ``args``."""
+    tables = cfg.read_tables(args.config, run_overrides(args))
+    return run_config(tables), cfg.build_table(tables, name, cls)

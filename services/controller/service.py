@@ -52,8 +52,8 @@ from common.topics import Topics
 from core.control.controller import Controller
 from core.control.sindy import SindyModel
 from core.control.trajectories import StreamedReference
-from core.run.config import RunConfig, gain_of, run_config
-from core.run.flags import add_run_flags, run_overrides
+from core.run.config import RunConfig, gain_of
+from core.run.flags import add_run_flags, load_run_and_table
 from core.run.parts import initial_command_rad, load_model, make_controller
 
 log = logging.getLogger("softsmith.controller")
@@ -331,9 +331,7 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def controller(args: argparse.Namespace) -> int:
-    tables = cfg.read_tables(args.config, run_overrides(args))
-    config = run_config(tables)
-    params = cfg.build_table(tables, "controller_service", ControllerServiceParams)
+    config, params = load_run_and_table(args, "controller_service", ControllerServiceParams)
     topics = Topics(args.robot)
     return serve_args(
         args,

@@ -52,8 +52,8 @@ from common.service import CountingPublisher, Service, add_service_arguments, se
 from common.tick_join import TickJoin
 from common.topics import Topics
 from core.predict.smith import Prediction, TrainingPair
-from core.run.config import RunConfig, run_config
-from core.run.flags import add_run_flags, run_overrides
+from core.run.config import RunConfig
+from core.run.flags import add_run_flags, load_run_and_table
 from core.run.parts import initial_command_rad, make_observer, make_predictor, warm_up_predictor
 from services.predictor.snapshot import capture, resume_from, save_snapshot
 
@@ -83,6 +83,13 @@ class PredictorServiceParams:
         cfg.check_count("predictor_service", self, ("max_queued_pairs",))
 
 
+def require_learned_method(config: RunConfig) -> None:
+    """ConfigError unless the run has a learned predictor (``--method baseline`` runs without one)."""
+    if not config.predictor.enabled:
+        raise ConfigError("the predictor service needs a learned method (--method ldn3, hist3 or hist7); "
+                          "the config says predictor.enabled = false")
+
+
 class PredictorService(Service):
     name = "predictor"
     poll_on_arrival = True  # passes run on Zenoh's receive thread (docs/architecture.md, "Concurrency")
@@ -97,10 +104,9 @@ class PredictorService(Service):
         params: PredictorServiceParams | None = None,
         snapshot_path: str | Path | None = None,
     ) -> None:
+        require_learned_method(config)
         predictor = make_predictor(config)
-        if predictor is None:
-            raise ConfigError("the predictor service needs a learned method: predictor.enabled is false "
-                              "(--method baseline runs without a predictor)")
+        assert predictor is not None
         self.predictor = predictor
         self.lockstep = lockstep
         self.service_params = params if params is not None else PredictorServiceParams()
@@ -346,12 +352,8 @@ def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def predictor(args: argparse.Namespace) -> int:
-    tables = cfg.read_tables(args.config, run_overrides(args))
-    config = run_config(tables)
-    if not config.predictor.enabled:
-        raise ConfigError("the predictor service needs a learned method (--method ldn3, hist3 or hist7); "
-                          "the config says predictor.enabled = false")
-    params = cfg.build_table(tables, "predictor_service", PredictorServiceParams)
+    config, params = load_run_and_table(args, "predictor_service", PredictorServiceParams)
+    require_learned_method(config)  # before anything connects
     topics = Topics(args.robot)
     return serve_args(
         args,

@@ -44,8 +44,8 @@ from common.service import CountingPublisher, Service, add_service_arguments, se
 from common.topics import Topics
 from core.devices.safety import STATUS_WATCHDOG_HOLD, STATUS_WATCHDOG_SAFE, SafetyParams, ServoSafety
 from core.plant.arm import ArmParams
-from core.run.config import RunConfig, run_config
-from core.run.flags import add_run_flags, run_overrides
+from core.run.config import RunConfig
+from core.run.flags import add_run_flags, load_run_and_table
 from core.run.parts import N_SERVOS, make_arm, warm_up_arm
 
 log = logging.getLogger("softsmith.sim")
@@ -292,9 +292,7 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def sim(args: argparse.Namespace) -> int:
-    tables = cfg.read_tables(args.config, run_overrides(args))
-    config = run_config(tables)
-    params = cfg.build_table(tables, "sim_service", SimServiceParams)
+    config, params = load_run_and_table(args, "sim_service", SimServiceParams)
     topics = Topics(args.robot)
     return serve_args(
         args,
