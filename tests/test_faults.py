@@ -41,14 +41,14 @@ from services.recorder.service import RecorderService
 from services.sim.service import SimService
 
 CONFIG = load_run_config([], [])
+TOPICS = Topics("flt")
+X0 = Arm(CONFIG.arm, seed=0).reset()
+KEYS = sorted(TOPICS.streams().values())
 
 
 def with_ticks(config, n_ticks: int):
     """``config`` with a protocol of ``n_ticks`` ticks (the sim serves that many)."""
     return replace(config, protocol=replace(config.protocol, duration_s=n_ticks * config.arm.dt_s))
-TOPICS = Topics("flt")
-X0 = Arm(CONFIG.arm, seed=0).reset()
-KEYS = sorted(TOPICS.streams().values())
 
 
 def _samples() -> list[msg.Message]:
