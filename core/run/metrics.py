@@ -55,3 +55,39 @@ def run_metrics(trace: Trace, transient_end_s: float, *, learned: bool) -> RunMe
     if learned:
         modelling = {p: xy_rms_mm((trace.correction - trace.target)[m]) for p, m in masks.items()}
     return RunMetrics(tracking, modelling, no_pred)
+
+
+@dataclass(frozen=True)
+class PathCharacter:
+    """How the tip went round the circle in the stable phase (the character of a run, beside its error).
+
+    With c the circle's centre (the spiral starts there: ``reference[0]``), p_k the measured tip and r_k the
+    reference, both relative to c in the XY plane:
+
+    - ``roundness_cv`` = std_k |p_k| / mean_k |p_k|: 0 for a round path of any radius, ~0.17 for the rounded
+      triangle a large per-cable play draws;
+    - ``lag_deg`` = mean_k arg(p_k / r_k) in degrees: negative when the tip trails the reference;
+    - ``radius_mm`` = mean_k |p_k|.
+    A round circle of radius R lagging by phi has an XY RMS error of 2 R sin(phi / 2) (22.5 mm for R = 50 mm,
+    phi = 26 deg: the paper's low gain).
+    """
+
+    roundness_cv: float
+    lag_deg: float
+    radius_mm: float
+
+
+def path_character(trace: Trace, transient_end_s: float) -> PathCharacter:
+    """The stable phase's :class:`PathCharacter` (a spiral-then-circle run; NaN rows are left out)."""
+    centre = trace.reference[0, :2]
+    stable = phase_masks(trace.t_s, transient_end_s)["stable"]
+    p = trace.pose[stable, :2] - centre
+    r = trace.reference[stable, :2] - centre
+    ok = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(r), axis=1) & (np.hypot(r[:, 0], r[:, 1]) > 0)
+    if not ok.any():
+        return PathCharacter(float("nan"), float("nan"), float("nan"))
+    p, r = p[ok], r[ok]
+    radius = np.hypot(p[:, 0], p[:, 1])
+    lag = np.angle((p[:, 0] + 1j * p[:, 1]) / (r[:, 0] + 1j * r[:, 1]))
+    return PathCharacter(float(np.std(radius) / np.mean(radius)), float(np.degrees(np.mean(lag))),
+                         float(np.mean(radius) * 1e3))
