@@ -37,3 +37,9 @@ study: $(STAMP)
 
 clean-venv:
 	rm -rf $(VENV)
+
+# Debian's chromium, for the headless-browser test of the web viewer in the slow stage (make test-slow;
+# tests/test_viz.py). Needs root and the Debian mirror; does nothing when chromium is already there.
+.PHONY: chromium
+chromium:
+	command -v chromium >/dev/null || (apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium)

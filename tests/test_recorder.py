@@ -1,9 +1,13 @@
-"""MCAP record/read: exact round trip (oracle: the mcap library's own indexed reader), truncation, garbage."""
+"""MCAP record/read: exact round trip (oracle: the mcap library's own indexed reader), JSON channels with
+schemas, truncation, garbage."""
 
 from __future__ import annotations
 
 import io
+import json
+import time
 
+import msgpack
 import numpy as np
 import pytest
 from mcap.data_stream import ReadDataStream
@@ -66,17 +70,24 @@ def test_file_layout_seen_by_the_mcap_library(tmp_path):
         reader = make_reader(fh, validate_crcs=True)
         summary = reader.get_summary()
         assert summary is not None
-        topics = sorted(c.topic for c in summary.channels.values())
-        assert topics == sorted({k for k, _, _ in TRAFFIC})  # one channel per key
-        assert {c.message_encoding for c in summary.channels.values()} == {"msgpack"}
+        encodings = {(c.topic, c.message_encoding) for c in summary.channels.values()}
+        # messages on a JSON channel per key (with its type's schema); the random bytes on a raw one
+        assert encodings == {(T.pose, "json"), (T.servo_command, "json"), (T.correction, "json"),
+                             (T.arm_shape, "json"), (T.alive("viz"), "application/octet-stream")}
+        schemas = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values() if c.schema_id}
+        assert schemas == {T.pose: "softsmith.Pose", T.servo_command: "softsmith.ServoCommand",
+                           T.correction: "softsmith.Correction", T.arm_shape: "softsmith.ArmShape"}
         assert {ci.compression for ci in summary.chunk_indexes} == {"zstd"}
         assert summary.statistics.message_count == len(TRAFFIC)
         assert reader.get_header().profile == "softsmith"
-        # the library's indexed reader gives the same messages (in log-time order)
+        # the library's indexed reader gives the same messages (in log-time order): the JSON of each message is
+        # its msgpack map, the raw bytes are the bytes sent
         theirs = [
-            (c.topic, msg.log_time, msg.data) for _, c, msg in reader.iter_messages(log_time_order=False)
+            (c.topic, msg.log_time, json.loads(msg.data) if c.message_encoding == "json" else msg.data)
+            for _, c, msg in reader.iter_messages(log_time_order=False)
         ]
-    assert sorted(theirs, key=lambda x: x[1]) == sorted(TRAFFIC, key=lambda x: x[1])
+    sent = [(k, t, msgpack.unpackb(p) if k != T.alive("viz") else p) for k, t, p in TRAFFIC]
+    assert sorted(theirs, key=lambda x: x[1]) == sorted(sent, key=lambda x: x[1])
     # per-channel sequence numbers count up from 0
     with path.open("rb") as fh:
         seqs: dict[str, list[int]] = {}
@@ -199,3 +210,127 @@ def test_missing_file_and_bad_arguments(tmp_path):
     with pytest.raises(RecordingError, match="after close"):
         rec.write(T.pose, b"y", 6)
     assert list(read_mcap(tmp_path / "x.mcap")) == [(T.pose, 5, b"x")]
+
+
+# ---------------------------------------------------------------------------------------------------
+# a recorded lockstep run, read with the mcap library and a JSON Schema validator alone
+
+
+def read_with_mcap_alone(path) -> list[tuple[str, str, int, int, dict]]:
+    """(topic, schema name, log_time, publish_time, message) of every message in file order, each decoded
+    through the schema its channel declares - with mcap, json and jsonschema only, no softsmith code."""
+    import jsonschema
+
+    out = []
+    validators: dict[int, jsonschema.Draft202012Validator] = {}
+    with open(path, "rb") as fh:
+        for schema, channel, record in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False):
+            assert channel.message_encoding == "json", channel
+            assert schema is not None and schema.encoding == "jsonschema", channel
+            validator = validators.get(schema.id)
+            if validator is None:
+                document = json.loads(schema.data)
+                jsonschema.Draft202012Validator.check_schema(document)
+                validator = validators[schema.id] = jsonschema.Draft202012Validator(document)
+            obj = json.loads(record.data)
+            validator.validate(obj)
+            out.append((channel.topic, schema.name, record.log_time, record.publish_time, obj))
+    return out
+
+
+def record_lockstep_run(tmp_path, log_time: str):
+    """2 s of the lockstep stack with the learned predictor, recorded by the recorder service."""
+    from memory_stack import run_lockstep
+
+    from core.run.config import load_run_config, with_run
+    from services.controller.service import ControllerService
+    from services.predictor.service import PredictorService
+    from services.recorder.service import RecorderService
+
+    config = with_run(load_run_config([], ["protocol.duration_s=2"]), method="ldn3", gain="medium")
+    topics = Topics("rec")
+    path = tmp_path / f"{log_time}.mcap"
+    sent, services = run_lockstep(config, [
+        lambda bus: PredictorService(bus, config, lockstep=True, topics=topics),
+        lambda bus: ControllerService(bus, config, lockstep=True, topics=topics),
+        lambda bus: RecorderService(bus, path, topics=topics, log_time=log_time, dt_s=config.arm.dt_s),
+    ], topics=topics, seed=2)
+    recorder = services[-1]
+    assert recorder.status()["messages"] == len(sent) and recorder.status()["raw"] == {}
+    return path, sent
+
+
+@pytest.fixture(scope="module")
+def tick_recording(tmp_path_factory):
+    return record_lockstep_run(tmp_path_factory.mktemp("tick"), "tick")
+
+
+def test_every_message_decodes_through_its_declared_schema(tick_recording):
+    path, sent = tick_recording
+    got = read_with_mcap_alone(path)
+    assert len(got) == len(sent)
+    # the oracle: the msgpack maps that were published, in the order they were published
+    assert [(topic, obj) for topic, _, _, _, obj in got] == [(k, msgpack.unpackb(p)) for k, p in sent]
+    assert {name for _, name, _, _, _ in got} == {
+        "softsmith.RunControl", "softsmith.Pose", "softsmith.ServoApplied", "softsmith.ServoCommand",
+        "softsmith.ControllerState", "softsmith.Correction", "softsmith.PredictorStats", "softsmith.ArmShape"}
+    assert all(name == f"softsmith.{obj['type']}" for _, name, _, _, obj in got)
+    # and read_mcap gives back the published bytes exactly
+    assert [(k, p) for k, _, p in read_mcap(path)] == sent
+
+
+def test_lockstep_log_time_is_the_run_time(tick_recording):
+    """log_time = start + tick * dt: the 2 s run spans 2 s of log time whatever its wall time was, and the
+    producer's stamp is the publish time."""
+    path, _ = tick_recording
+    got = read_with_mcap_alone(path)
+    start = got[0][2]
+    assert got[0][4]["type"] == "RunControl" and got[0][4]["tick"] == 0
+    for _, _, log_time, publish_time, obj in got:
+        assert log_time - start == obj["tick"] * 20_000_000
+        assert publish_time == obj["stamp_ns"]
+    last = max(obj["tick"] for *_, obj in got)
+    assert last == 99  # 2 s at 50 Hz: ticks 0-99 (the sim's stop message names the last tick)
+    assert (max(t for _, _, t, _, _ in got) - start) / 1e9 == pytest.approx(99 * 0.02)
+
+
+def test_stamp_log_time_is_the_message_stamp(tmp_path):
+    path, _ = record_lockstep_run(tmp_path, "stamp")
+    got = read_with_mcap_alone(path)
+    assert all(log_time == obj["stamp_ns"] == publish_time for _, _, log_time, publish_time, obj in got)
+
+
+def test_a_schema_refuses_what_its_type_does_not_carry():
+    """The schemas can fail: a wrong shape, a missing field, an extra field, a string for a number."""
+    import jsonschema
+
+    from services.recorder.schemas import schema_bytes
+
+    validator = jsonschema.Draft202012Validator(json.loads(schema_bytes("Pose")))
+    good = msgpack.unpackb(m.encode(m.Pose.from_vector(3, 7, np.zeros(6))))
+    validator.validate(good)
+    for bad in ({**good, "position_m": [0.0, 0.0]}, {k: v for k, v in good.items() if k != "valid"},
+                {**good, "extra": 1}, {**good, "tick": "3"}, {**good, "tick": -1}, {**good, "type": "ArmShape"}):
+        with pytest.raises(jsonschema.ValidationError):
+            validator.validate(bad)
+    stats = jsonschema.Draft202012Validator(json.loads(schema_bytes("PredictorStats")))
+    old = msgpack.unpackb(m.encode(m.PredictorStats(1, 2, dictionary_size=3, training_lag_ticks=7,
+                                                    mean_variance=0.1, updates=4, rejected=0)))
+    del old["relearns"]  # a field added later may be absent (recordings made before it)
+    stats.validate(old)
+
+
+def test_a_lockstep_recording_replays_at_the_run_speed(tick_recording):
+    """Paced by its log times, the 2 s lockstep run (99 ticks after the first) replays in 99 * 20 ms / speed."""
+    from common.bus import MemoryBus, MemoryHub
+    from services.recorder.service import replay_into
+
+    path, sent = tick_recording
+    hub = MemoryHub()
+    got = MemoryBus(hub).queue(Topics("rec").all(), 100_000)
+    speed = 4.0
+    t0 = time.monotonic()
+    assert replay_into(MemoryBus(hub), path, speed=speed) == len(sent)
+    elapsed_s = time.monotonic() - t0
+    assert 99 * 0.02 / speed - 0.005 <= elapsed_s < 99 * 0.02 / speed + 1.0
+    assert got.drain() == sent

@@ -37,3 +37,30 @@ def test_recorder_then_replay_gives_the_same_messages(tmp_path):
     n = replay_into(MemoryBus(hub), tmp_path / "run.mcap", speed=0)
     assert n == len(sent)
     assert got.drain() == sent
+
+
+def test_a_recording_made_before_the_json_channels_still_replays(tmp_path):
+    """The recordings of earlier versions: one ``msgpack`` channel per key, no schema (written here with the
+    mcap library itself, as the old recorder did). read_mcap and replay give back their bytes."""
+    from mcap.writer import CompressionType, Writer
+
+    topics = Topics("old")
+    sent = []
+    path = tmp_path / "old.mcap"
+    with path.open("wb") as fh:
+        writer = Writer(fh, compression=CompressionType.ZSTD)
+        writer.start(profile="softsmith", library="softsmith")
+        channels = {key: writer.register_channel(topic=key, message_encoding="msgpack", schema_id=0)
+                    for key in (topics.pose, topics.servo_command)}
+        for k in range(50):
+            for key, m in ((topics.pose, msg.Pose.from_vector(k, k, [0.01, 0, -0.4, 0, 0, 0.01 * k])),
+                           (topics.servo_command, msg.ServoCommand(k, k, goal_rad=[3.0] * 6))):
+                payload = msg.encode(m)
+                writer.add_message(channel_id=channels[key], log_time=1_000 + k, data=payload, publish_time=1_000 + k)
+                sent.append((key, payload))
+        writer.finish()
+    assert [(k, p) for k, _t, p in read_mcap(path)] == sent
+    hub = MemoryHub()
+    got = MemoryBus(hub).queue(topics.all(), 1000)
+    assert replay_into(MemoryBus(hub), path, speed=0) == len(sent)
+    assert got.drain() == sent

@@ -1,11 +1,22 @@
 """Record bus traffic to MCAP and read it back.
 
-One MCAP channel per key expression, ``message_encoding="msgpack"`` (the payload bytes exactly as they
-travelled, see :mod:`common.messages`), no schema record (msgpack is self-describing), chunks
-compressed with zstd (or lz4), CRCs on chunks and on the whole data section.
+Channels and encodings. A payload that is a softsmith message (:func:`common.messages.decode_any` accepts
+it) is written as JSON on a channel with ``message_encoding="json"`` and the JSON Schema of its type
+(``softsmith.Pose``, ... from :mod:`services.recorder.schemas`, schema encoding ``jsonschema``), which is what
+Foxglove and other MCAP tools decode. Anything else that travelled on the bus (junk a fault test sent, a
+message whose msgpack is not the canonical packing, which its JSON could not give back byte for byte) is
+written as received on a schema-less channel of that key, ``message_encoding="application/octet-stream"``.
+So a key has one channel per encoding it was seen with. Chunks are compressed with zstd (or lz4), with
+CRCs on chunks and on the whole data section.
 
-``log_time_ns`` is the recorder's receive time; ``publish_time_ns`` defaults to it (the source stamp
-lives inside the payload). :func:`read_mcap` yields messages in the order they were written.
+Reading: :func:`read_mcap` yields ``(key, log_time_ns, payload)`` in the order the messages were written,
+``payload`` being the msgpack bytes exactly as they travelled - from a JSON channel repacked (msgpack's
+packing of a map is canonical and Python's JSON floats round-trip exactly, so the writer checks that the
+repacked bytes equal the payload before it picks JSON); from a ``msgpack`` channel (recordings made before
+the JSON channels) or a raw one, the stored bytes.
+
+Times: ``log_time_ns`` and ``publish_time_ns`` are what the caller gives (the recorder service: the
+message's own time, see :mod:`services.recorder.service`); ``publish_time_ns`` defaults to ``log_time_ns``.
 
 A file the recorder never closed (crash, kill -9) has no footer: :func:`read_mcap` raises
 RecordingError saying so, unless ``allow_truncated=True``, which yields every message of the
@@ -14,33 +25,60 @@ complete chunks and stops at the cut. Garbage or corrupted files raise Recording
 
 from __future__ import annotations
 
+import json
 import logging
 import struct
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
+import msgpack
 import zstandard
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, Message
+from mcap.records import Channel
+from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from common.errors import RecordingError
+from common.messages import Message, MessageRejected, decode_any
+from services.recorder.schemas import schema_bytes, schema_name
 
 log = logging.getLogger("softsmith.recorder")
 
-MESSAGE_ENCODING = "msgpack"
+#: the encoding of the channels of softsmith messages, and of their schemas
+JSON_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+#: payloads that are not (canonical) softsmith messages, stored as received
+RAW_ENCODING = "application/octet-stream"
+#: what recordings made before the JSON channels declared (read as the payload bytes)
+MSGPACK_ENCODING = "msgpack"
 PROFILE = "softsmith"
 _MAGIC = b"\x89MCAP0\r\n"
 _COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _UINT64_MAX = 2**64 - 1
-# what a corrupted file can make the mcap reader and its decompressors raise
-_READ_ERRORS = (McapError, struct.error, ValueError, KeyError, IndexError, RuntimeError, zstandard.ZstdError)
+# what a corrupted file can make the mcap reader and its decompressors raise; MemoryError: a corrupted length
+# field of a record the reader then tries to allocate (seen in a schema record, which has no CRC of its own)
+_READ_ERRORS = (McapError, struct.error, ValueError, KeyError, IndexError, RuntimeError, zstandard.ZstdError,
+                MemoryError)
+
+
+#: ``message`` default of :meth:`McapRecorder.write`: decode the payload there
+DECODE = object()
+
+
+def json_of(payload: bytes, message: Message | None) -> bytes | None:
+    """The JSON text of a payload whose decoded message is ``message``, if the JSON gives the payload back byte
+    for byte when repacked; else None (not a message, or a msgpack packing that is not the canonical one)."""
+    if message is None:
+        return None
+    text = json.dumps(msgpack.unpackb(payload, raw=False), separators=(",", ":")).encode()
+    return text if msgpack.packb(json.loads(text), use_bin_type=True) == bytes(payload) else None
 
 
 class McapRecorder:
-    """Write ``(key, payload, log_time_ns)`` to an MCAP file, one channel per key expression.
+    """Write ``(key, payload, log_time_ns)`` to an MCAP file: softsmith messages as JSON with their schema,
+    anything else as received (module docstring).
 
     ``compression``: "zstd" (default), "lz4" or "none". ``chunk_size_bytes``: a chunk is compressed
     and written once it holds this much; a crash loses at most the open chunk.
@@ -52,9 +90,12 @@ class McapRecorder:
         if not chunk_size_bytes > 0:
             raise RecordingError(f"chunk_size_bytes must be > 0, got {chunk_size_bytes}")
         self.path = Path(path)
-        self._channels: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}  # (key, schema name or "") -> channel id
+        self._schemas: dict[str, int] = {}  # schema name -> schema id
         self._sequence: dict[int, int] = {}
         self.messages_written = 0
+        #: payloads written raw (not a softsmith message, or not canonically packed), per key
+        self.raw_written: dict[str, int] = {}
         try:
             self._file: IO[bytes] | None = self.path.open("wb")
             self._writer = Writer(
@@ -71,12 +112,31 @@ class McapRecorder:
     @property
     def keys(self) -> list[str]:
         """Key expressions recorded so far, in order of first appearance."""
-        return list(self._channels)
+        return list(dict.fromkeys(key for key, _ in self._channels))
+
+    def _channel(self, key: str, message: Message | None) -> int:
+        name = schema_name(type(message)) if message is not None else ""
+        channel_id = self._channels.get((key, name))
+        if channel_id is None:
+            if message is None:
+                channel_id = self._writer.register_channel(topic=key, message_encoding=RAW_ENCODING, schema_id=0)
+            else:
+                schema_id = self._schemas.get(name)
+                if schema_id is None:
+                    schema_id = self._schemas[name] = self._writer.register_schema(
+                        name=name, encoding=SCHEMA_ENCODING, data=schema_bytes(message.TYPE))
+                channel_id = self._writer.register_channel(topic=key, message_encoding=JSON_ENCODING,
+                                                           schema_id=schema_id)
+            self._channels[(key, name)] = channel_id
+            self._sequence[channel_id] = 0
+        return channel_id
 
     def write(
-        self, key: str, payload: bytes, log_time_ns: int, *, publish_time_ns: int | None = None
+        self, key: str, payload: bytes, log_time_ns: int, *, publish_time_ns: int | None = None,
+        message: Message | None | object = DECODE,
     ) -> None:
-        """Append one message on ``key`` (its channel is created on first use)."""
+        """Append one message on ``key`` (its channel is created on first use). ``message``: the payload
+        decoded already (None: it is not a message), to spare a second decode; by default it is decoded here."""
         if self._file is None:
             raise RecordingError(f"{self.path}: write after close")
         if not isinstance(key, str) or not key:
@@ -87,20 +147,26 @@ class McapRecorder:
         for name, t in (("log_time_ns", log_time_ns), ("publish_time_ns", publish)):
             if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= _UINT64_MAX:
                 raise RecordingError(f"{name} must be an integer in [0, 2^64), got {t!r}")
+        if message is DECODE:
+            try:
+                message = decode_any(payload)
+            except MessageRejected:
+                message = None
+        if message is not None and not isinstance(message, Message):
+            raise RecordingError(f"message on {key} must be a softsmith message or None, got {type(message).__name__}")
+        data = json_of(payload, message)
+        if data is None:
+            message = None
+            data = bytes(payload)
+            self.raw_written[key] = self.raw_written.get(key, 0) + 1
         try:
-            channel_id = self._channels.get(key)
-            if channel_id is None:
-                channel_id = self._writer.register_channel(
-                    topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0
-                )
-                self._channels[key] = channel_id
-                self._sequence[channel_id] = 0
+            channel_id = self._channel(key, message)
             seq = self._sequence[channel_id]
             self._sequence[channel_id] = (seq + 1) % 2**32  # MCAP sequence is uint32
             self._writer.add_message(
                 channel_id=channel_id,
                 log_time=log_time_ns,
-                data=bytes(payload),
+                data=data,
                 publish_time=publish,
                 sequence=seq,
             )
@@ -156,7 +222,7 @@ def read_mcap(path: str | Path, *, allow_truncated: bool = False) -> Iterator[tu
 
 
 def _iter_messages(path: Path, allow_truncated: bool) -> Iterator[tuple[str, int, bytes]]:
-    channels: dict[int, str] = {}
+    channels: dict[int, tuple[str, bool]] = {}  # channel id -> (key, JSON channel)
     count = 0
     size = path.stat().st_size
     with path.open("rb") as fh:
@@ -164,13 +230,20 @@ def _iter_messages(path: Path, allow_truncated: bool) -> Iterator[tuple[str, int
         try:
             for record in reader.records:
                 if isinstance(record, Channel):
-                    channels[record.id] = record.topic
-                elif isinstance(record, Message):
-                    topic = channels.get(record.channel_id)
-                    if topic is None:
+                    channels[record.id] = (record.topic, record.message_encoding == JSON_ENCODING)
+                elif isinstance(record, McapMessage):
+                    channel = channels.get(record.channel_id)
+                    if channel is None:
                         raise RecordingError(f"{path}: message on unknown channel {record.channel_id}")
+                    topic, is_json = channel
+                    data = bytes(record.data)
+                    if is_json:
+                        try:
+                            data = msgpack.packb(json.loads(data), use_bin_type=True)
+                        except (ValueError, TypeError) as exc:  # what a CRC cannot catch: a bad writer
+                            raise RecordingError(f"{path}: message {count} on {topic} is not JSON: {exc}") from exc
                     count += 1
-                    yield topic, record.log_time, bytes(record.data)
+                    yield topic, record.log_time, data
         except RecordingError:
             raise
         except (EndOfFile, *_READ_ERRORS) as exc:

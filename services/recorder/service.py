@@ -1,14 +1,29 @@
 """``softsmith recorder`` writes every message under ``softsmith/<robot>/**`` to MCAP; ``softsmith replay``
 publishes a recording again.
 
-The recorder drains a FIFO subscription from its own loop every :data:`DRAIN_PERIOD_S` and writes each
-sample with the drain time as log time (so log times are late by up to that period; each message also
-carries its publisher's ``stamp_ns``). The subscription does not wake the loop (``wake=False``): waking
-the recorder on each of the ~5 messages per tick, with a callback per sample on Zenoh's receive thread,
-took CPU that the lockstep chain sim -> predictor -> controller needs on a 2-core machine (lockstep
-~300 -> ~370 ticks/s without those wake-ups while other jobs loaded both cores). Its status (``recorder/config``
-query) reports how many messages it wrote, per key, so the launcher can wait until everything published
-has been recorded before it stops the run.
+The recorder drains a FIFO subscription from its own loop every :data:`DRAIN_PERIOD_S`, decodes each sample
+(a softsmith message goes to a JSON channel with its schema, anything else is kept raw and counted:
+:mod:`services.recorder.mcap_io`) and writes it with a log time taken from the message itself
+(:class:`LogClock`), so a recording plays back at the speed of the run it holds:
+
+- ``stamp`` (the default in real time): ``log_time`` = the message's ``stamp_ns``, its producer's wall clock
+  when it made the message (every softsmith service stamps with ``time.time_ns()``). On several machines
+  their clocks must agree (NTP/PTP) for the channels to line up; ``receive`` does not need that;
+- ``tick`` (the default with ``--lockstep``): ``log_time`` = the run's start + ``tick * dt``. A lockstep run
+  goes as fast as the machine allows (10 s of run in ~3 s), and its stamps follow the wall clock, so only the
+  tick gives the run's own time. The start is the recorder's wall clock at the first message, less that
+  message's ``tick * dt``, taken again at each run's ``RunControl("start")``;
+- ``receive``: the recorder's wall clock when it drained the sample (late by up to the drain period).
+
+``publish_time`` is always the message's ``stamp_ns``. A payload that is not a message has no time of its own:
+it gets the receive time (``stamp``, ``receive``) or the last log time written (``tick``).
+
+The subscription does not wake the loop (``wake=False``): waking the recorder on each of the ~5 messages
+per tick, with a callback per sample on Zenoh's receive thread, took CPU that the lockstep chain
+sim -> predictor -> controller needs on a 2-core machine (lockstep ~300 -> ~370 ticks/s without those
+wake-ups while other jobs loaded both cores). Its status (``recorder/config`` query) reports how many
+messages it wrote, per key, so the launcher can wait until everything published has been recorded before
+it stops the run.
 
 Where a message could be lost on its way here: not in the recorder's FIFO (65 536 samples, emptied every
 :data:`DRAIN_PERIOD_S`; a full Zenoh FIFO would block the session's receive thread,
@@ -18,7 +33,8 @@ runs every process with 16 batches per priority instead of Zenoh's 2 for that re
 (``deploy.stack.TX_QUEUE_BATCHES``; docs/lab-deployment.md has the measurements).
 
 Replay publishes the messages in order on their own key expressions, paced by
-their log times divided by ``--speed`` (0 = as fast as possible).
+their log times divided by ``--speed`` (0 = as fast as possible); it reads recordings of either kind (JSON
+channels, or the msgpack channels of recordings made before them).
 """
 
 from __future__ import annotations
@@ -32,32 +48,77 @@ from pathlib import Path
 from typing import Any
 
 from common.bus import Bus
-from common.errors import RecordingError
+from common.errors import ConfigError, RecordingError
+from common.messages import Message, MessageRejected, RunControl, decode_any
 from common.service import Service, add_service_arguments, bus_config_from_args, serve_args, stop_signals
 from common.topics import Topics
 from services.recorder.mcap_io import McapRecorder, read_mcap
 
 log = logging.getLogger("softsmith.recorder")
 
-#: how often the loop empties the FIFO and writes (s): the log-time resolution
+#: how often the loop empties the FIFO and writes (s): the resolution of the ``receive`` log time
 DRAIN_PERIOD_S = 0.005
+#: where a recording's log times come from (module docstring)
+LOG_TIMES = ("stamp", "tick", "receive")
+
+
+class LogClock:
+    """The MCAP log time of each recorded message (module docstring): ``mode`` in :data:`LOG_TIMES`, ``dt_s``
+    the tick period (``tick`` mode)."""
+
+    def __init__(self, mode: str, dt_s: float = 0.02) -> None:
+        if mode not in LOG_TIMES:
+            raise ConfigError(f"log time {mode!r} unknown; valid: {', '.join(LOG_TIMES)}")
+        if not (isinstance(dt_s, int | float) and 0 < dt_s < float("inf")):
+            raise ConfigError(f"dt_s must be a positive number, got {dt_s!r}")
+        self.mode = mode
+        self.dt_ns = round(dt_s * 1e9)
+        self._start_ns: int | None = None  # tick mode: the wall time of tick 0 of this run
+        self._last_ns = 0
+
+    def log_time_ns(self, message: Message | None, receive_ns: int) -> int:
+        if message is None:
+            t = self._last_ns if self.mode == "tick" and self._start_ns is not None else receive_ns
+        elif self.mode == "stamp":
+            t = message.stamp_ns
+        elif self.mode == "receive":
+            t = receive_ns
+        else:
+            if self._start_ns is None or (isinstance(message, RunControl) and message.command == "start"):
+                self._start_ns = max(0, receive_ns - message.tick * self.dt_ns)
+            t = self._start_ns + message.tick * self.dt_ns
+        self._last_ns = t
+        return t
 
 
 class RecorderService(Service):
     name = "recorder"
 
-    def __init__(self, bus: Bus, path: str | Path, *, topics: Topics) -> None:
+    def __init__(self, bus: Bus, path: str | Path, *, topics: Topics, log_time: str = "stamp",
+                 dt_s: float = 0.02) -> None:
+        self.clock = LogClock(log_time, dt_s)
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = McapRecorder(self.path)
         self._queue = bus.queue(topics.all(), 65536, wake=False)
         self.per_key: Counter[str] = Counter()
+        self._warned_raw: set[str] = set()
 
     def poll(self, now_s: float) -> bool:
         items = self._queue.drain()
-        stamp = time.time_ns()
+        receive_ns = time.time_ns()
         for key, payload in items:
-            self._writer.write(key, payload, stamp)
+            try:
+                message: Message | None = decode_any(payload)
+            except MessageRejected as exc:
+                message = None
+                if key not in self._warned_raw:  # one line per key; the status counts them all
+                    self._warned_raw.add(key)
+                    log.warning("recorder: a payload on %s is not a softsmith message (%s: %s): recorded raw, "
+                                "without a schema; further ones on this key are only counted", key, exc.reason, exc)
+            stamp_ns = message.stamp_ns if message is not None else receive_ns
+            self._writer.write(key, payload, self.clock.log_time_ns(message, receive_ns), publish_time_ns=stamp_ns,
+                               message=message)
             self.per_key[key] += 1
         return bool(items)
 
@@ -71,6 +132,8 @@ class RecorderService(Service):
             "path": str(self.path),
             "messages": sum(self.per_key.values()),
             "per_key": dict(self.per_key),
+            "raw": dict(self._writer.raw_written),
+            "log_time": self.clock.mode,
             "dropped": int(getattr(self._queue, "dropped", 0)),
         }
 
@@ -83,11 +146,19 @@ class RecorderService(Service):
 def add_recorder_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
     parser.add_argument("--out", required=True, metavar="FILE.mcap", help="where to write the recording")
+    parser.add_argument("--log-time", choices=LOG_TIMES, default=None,
+                        help="MCAP log time: the messages' stamp_ns (default in real time), the run's start + "
+                        "tick * dt (default with --lockstep: plays back at the run's speed), or the receive time")
+    parser.add_argument("--dt", type=float, default=0.02, metavar="S",
+                        help="tick period for --log-time tick, s (default 0.02)")
 
 
 def recorder(args: argparse.Namespace) -> int:
     topics = Topics(args.robot)
-    return serve_args(args, lambda bus: RecorderService(bus, args.out, topics=topics))
+    log_time = args.log_time or ("tick" if args.lockstep else "stamp")
+    clock = LogClock(log_time, args.dt)  # a bad --dt fails here, before the bus is opened
+    return serve_args(args, lambda bus: RecorderService(bus, args.out, topics=topics, log_time=clock.mode,
+                                                        dt_s=args.dt))
 
 
 def replay_into(bus: Bus, path: str | Path, *, speed: float = 1.0, stop: threading.Event | None = None) -> int:
