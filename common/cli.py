@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
               "exit 0 if the router answers and the named services are alive (for healthchecks)"),
     "predictor": ("services.predictor.service", "predictor", "the learned Smith predictor on the bus"),
     "controller": ("services.controller.service", "controller", "the STSMC controller on the bus"),
+    "reference": ("services.reference.service", "reference",
+                  "publish controller/reference at 50 Hz from a trajectory, a CSV file or lines on stdin (x y z, m)"),
     "recorder": ("services.recorder.service", "recorder", "record the robot's namespace to MCAP"),
     "replay": ("services.recorder.service", "replay", "publish an MCAP recording on the bus again"),
     "up": ("deploy.launcher", "up", "bring up router + services, run the protocol, collect the results"),

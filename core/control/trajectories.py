@@ -289,40 +289,94 @@ def make_trajectory(params: TrajectoryParams, center_pose: ArrayLike) -> Traject
     return _CLASSES[params.name](params, center)
 
 
-class StreamedReference:
-    """An external reference stream (e.g. a hand tracker guiding the arm), held when it goes stale.
+#: why :meth:`StreamedReference.update` refused a sample (``ReferenceRejected.reason``)
+REFERENCE_REJECTIONS = ("shape", "non_finite", "workspace", "old")
 
-    ``update(t_s, pose, rate)`` stores the newest sample; ``sample(t_s)`` returns it extrapolated
-    r(t) = pose + rate (t - t_sample) while it is younger than ``stale_after_s``, and afterwards holds
-    the last extrapolated pose with zero rate (so the arm stops where the guide left it). Before the
-    first sample it holds ``hold_pose``.
+
+class ReferenceRejected(InputError):
+    """A reference sample that :class:`StreamedReference` will not follow; ``reason`` in REFERENCE_REJECTIONS."""
+
+    def __init__(self, reason: str, text: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+
+
+class StreamedReference:
+    """An external reference stream (a person guiding the arm with a tracked wand, a planner), held when it stops.
+
+    ``update(t_s, pose, rate)`` adds a sample (pose (6,) [m, rotation vector rad], rate (6,) per second) of time
+    ``t_s``. ``sample(t)`` follows the newest sample of time t_j <= t, extrapolated: r(t) = pose_j + rate_j
+    (t - t_j), while it is at most ``stale_after_s`` old; after that it holds where the extrapolation got to at
+    ``stale_after_s`` with zero rate (``stale`` is True), so the arm stops where the guide left it, without a
+    jump; a newer sample resumes it. A sample ahead of t (a publisher sends the reference of the next tick,
+    and it may arrive before the controller acts on this one) waits for its time; while only such samples exist,
+    the earliest is extrapolated back to t. Before the first sample it holds ``hold_pose`` (the run's first pose)
+    with zero rate.
+
+    The workspace is the ball of radius ``max_offset_m`` around ``hold_pose``'s position (a run starts at the
+    centre of the arm's workspace): a sample whose position, or the point its rate carries it to before it
+    goes stale, lies outside is refused (the ball is convex, so the whole extrapolated segment then lies
+    inside). Refused samples - wrong shape, NaN/Inf, outside the workspace, older than the newest one -
+    raise :class:`ReferenceRejected` and change nothing.
     """
 
-    def __init__(self, hold_pose: np.ndarray, *, stale_after_s: float = 0.2) -> None:
+    #: samples kept: the newest one at or before the time last sampled, and those after it
+    MAX_SAMPLES = 16
+
+    def __init__(self, hold_pose: np.ndarray, *, stale_after_s: float = 0.2, max_offset_m: float = math.inf) -> None:
         if not stale_after_s > 0:
             raise ConfigError(f"stale_after_s must be > 0, got {stale_after_s}")
+        if not max_offset_m > 0:
+            raise ConfigError(f"max_offset_m must be > 0, got {max_offset_m}")
         self.stale_after_s = stale_after_s
-        self._pose = np.array(hold_pose, dtype=float)
-        self._rate = np.zeros(self._pose.shape)
-        self._t_s: float | None = None
+        self.max_offset_m = max_offset_m
+        self._hold = np.array(hold_pose, dtype=float)
+        self._centre_m = self._hold[:3].copy()
+        self._samples: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t_s, pose, rate), increasing t_s
         self.stale = True
+
+    @property
+    def has_sample(self) -> bool:
+        """Whether a sample was accepted yet (before that the reference holds the first pose)."""
+        return bool(self._samples)
 
     def update(self, t_s: float, pose: np.ndarray, rate: np.ndarray) -> None:
         pose = np.asarray(pose, dtype=float)
         rate = np.asarray(rate, dtype=float)
-        if pose.shape != self._pose.shape or rate.shape != self._pose.shape:
-            raise InputError(f"reference pose and rate must have shape {self._pose.shape}")
-        if not (np.isfinite(pose).all() and np.isfinite(rate).all()):
-            raise InputError("reference contains NaN or Inf")
-        self._pose, self._rate, self._t_s = pose.copy(), rate.copy(), float(t_s)
+        if pose.shape != self._hold.shape or rate.shape != self._hold.shape:
+            raise ReferenceRejected("shape", f"reference pose and rate must have shape {self._hold.shape}, "
+                                             f"got {pose.shape} and {rate.shape}")
+        if not (np.isfinite(pose).all() and np.isfinite(rate).all() and math.isfinite(t_s)):
+            raise ReferenceRejected("non_finite", "reference contains NaN or Inf")
+        newest_s = self._samples[-1][0] if self._samples else -math.inf
+        if t_s < newest_s:
+            raise ReferenceRejected("old", f"reference of t = {t_s:.3f} s is older than the newest, {newest_s:.3f} s")
+        held_m = pose[:3] + rate[:3] * self.stale_after_s  # where the extrapolation stops
+        for what, point in (("position", pose[:3]), ("extrapolated position", held_m)):
+            offset_m = float(np.linalg.norm(point - self._centre_m))
+            if not offset_m <= self.max_offset_m:
+                raise ReferenceRejected(
+                    "workspace", f"reference {what} {np.round(point, 4).tolist()} m is {offset_m:.3f} m from the "
+                    f"workspace centre {np.round(self._centre_m, 4).tolist()} m, farther than {self.max_offset_m:g} m")
+        if t_s == newest_s:
+            self._samples.pop()  # the same time again: the newer word wins
+        self._samples.append((float(t_s), pose.copy(), rate.copy()))
+        del self._samples[:-self.MAX_SAMPLES]
 
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        if self._t_s is None:
+        if not self._samples:
             self.stale = True
-            return self._pose.copy(), np.zeros(self._pose.shape)
-        age = t_s - self._t_s
+            return self._hold.copy(), np.zeros(self._hold.shape)
+        past = [i for i, (t_j, _, _) in enumerate(self._samples) if t_j <= t_s]
+        if not past:  # only samples ahead of t: the earliest, extrapolated back
+            t_j, pose, rate = self._samples[0]
+            self.stale = False
+            return pose + rate * (t_s - t_j), rate.copy()
+        del self._samples[:past[-1]]  # what is older than the sample in use is never used again
+        t_j, pose, rate = self._samples[0]
+        age = t_s - t_j
         if age <= self.stale_after_s:
             self.stale = False
-            return self._pose + self._rate * max(age, 0.0), self._rate.copy()
+            return pose + rate * age, rate.copy()
         self.stale = True
-        return self._pose + self._rate * self.stale_after_s, np.zeros(self._pose.shape)
+        return pose + rate * self.stale_after_s, np.zeros(self._hold.shape)

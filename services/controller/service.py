@@ -19,7 +19,14 @@ that tick (y_hat_k = 0):
 The wait is ``correction_wait_s`` in real time (the predictor answers in well under a millisecond on
 loopback) and ``LOCKSTEP_WAIT_S`` in lockstep, where it only guards against a dead predictor.
 The reference is the configured trajectory centred on the first pose, or (``--external-reference``)
-the ``controller/reference`` stream, held when it goes stale.
+the ``controller/reference`` stream (:class:`~core.control.trajectories.StreamedReference`; ``softsmith
+reference`` publishes one): each sample of tick j is the reference of time j dt, extrapolated with its rate
+until ``reference_stale_after_s`` old and then held (the arm stops where the guide left it) until a newer one
+arrives. A sample that came before the first pose is kept and applied with it. A sample that is not a valid
+message (NaN/Inf, wrong shape), lies farther than ``reference_max_offset_m`` from the first pose (the
+workspace centre, where a run starts) or is older than the newest is refused: counted by reason in the
+status (``reference.rejected``), one log line for the first of a run of refusals; the last good reference
+stays. Going stale and coming back are logged too (one line each) and counted (``reference.stale_events``).
 
 Tracker watchdog (real time): with no valid pose for ``tracker_timeout_s`` the tracker is *stale*: the
 controller commands nothing (so the servos' own watchdog holds and then parks them), reports
@@ -51,7 +58,7 @@ from common.tick_join import BUFFER_TICKS, TickJoin
 from common.topics import Topics
 from core.control.controller import Controller
 from core.control.sindy import SindyModel
-from core.control.trajectories import StreamedReference
+from core.control.trajectories import ReferenceRejected, StreamedReference
 from core.run.config import RunConfig, gain_of
 from core.run.flags import add_run_flags, load_run_and_table
 from core.run.parts import initial_command_rad, load_model, make_controller
@@ -78,6 +85,11 @@ class ControllerServiceParams:
     enough to act on a normal run would throw good corrections away. The defaults (about 3x the largest
     normal values) only catch a model whose uncertainty has blown up. ``tracker_timeout_s``: no valid
     pose for this long (real time) = the tracker is stale.
+
+    External reference (``--external-reference``): a sample older than ``reference_stale_after_s`` (run time,
+    ticks x dt) is stale and its pose held; samples farther than ``reference_max_offset_m`` from the run's
+    first pose - or whose rate would carry them there before they go stale - are refused. The default 0.1 m is
+    twice the paper's 5 cm circle; the simulated arm's servo limits allow about that much.
     """
 
     correction_wait_s: float = CORRECTION_WAIT_S
@@ -86,10 +98,13 @@ class ControllerServiceParams:
     max_position_std_m: float = 0.015
     max_rotation_std_rad: float = 0.1
     tracker_timeout_s: float = 0.1
+    reference_stale_after_s: float = 0.2
+    reference_max_offset_m: float = 0.1
 
     def __post_init__(self) -> None:
         cfg.check_positive("controller_service", self,
-                           ("correction_wait_s", "max_position_std_m", "max_rotation_std_rad", "tracker_timeout_s"))
+                           ("correction_wait_s", "max_position_std_m", "max_rotation_std_rad", "tracker_timeout_s",
+                            "reference_stale_after_s", "reference_max_offset_m"))
         cfg.check_count("controller_service", self, ("stale_ticks",), minimum=0)
         if not self.stale_ticks < BUFFER_TICKS // 2:
             raise ConfigError(f"controller_service.stale_ticks must be < {BUFFER_TICKS // 2}")
@@ -150,6 +165,13 @@ class ControllerService(Service):
         self.fallback_absent = 0  # 'none' ticks with no predictor alive (the others: it was late)
         self.rejected_inputs = 0
         self.invalid_poses = 0
+        self._pending_reference: msg.Reference | None = None  # the newest sample before the first pose
+        self.reference_accepted = 0
+        self.reference_bad_messages = 0
+        self.reference_rejected: dict[str, int] = {}
+        self.reference_stale_events = 0
+        self._refusing_references = False  # in a run of refusals: logged once
+        self._reference_stale = False  # the state last seen, to log its changes
 
     def poll(self, now_s: float) -> bool:
         busy = False
@@ -159,9 +181,7 @@ class ControllerService(Service):
                 self.join.add_partner(m.tick, m)
                 busy = True
         for _key, payload in self._references.drain():
-            m = self.decode.decode(payload, msg.Reference)
-            if m is not None and self.reference is not None:
-                self.reference.update(m.tick * self.dt_s, m.pose, m.rate)
+            self._take_reference(payload)
         for _key, payload in self._run_control.drain():
             m = self.decode.decode(payload, msg.RunControl)
             if m is not None:
@@ -233,6 +253,56 @@ class ControllerService(Service):
                 return "uncertain"
         return "fresh"
 
+    # -- the external reference
+
+    def _take_reference(self, payload: bytes) -> None:
+        try:
+            m = msg.decode(payload, msg.Reference)
+        except msg.MessageRejected as exc:
+            self.reference_bad_messages += 1  # also counted in rejected_messages, with every other bad message
+            self._refuse_reference(exc.reason, f"not a valid Reference message: {exc}")
+            return
+        if not self.external_reference:
+            return  # someone else's stream: this controller follows its own trajectory
+        if self.reference is None:  # no first pose yet: keep the newest, apply it with the first pose
+            if self._pending_reference is None or m.tick >= self._pending_reference.tick:
+                self._pending_reference = m
+            return
+        self._apply_reference(m)
+
+    def _apply_reference(self, m: msg.Reference) -> None:
+        if self.reference is None:
+            return
+        try:
+            self.reference.update(m.tick * self.dt_s, m.pose, m.rate)
+        except ReferenceRejected as exc:
+            self._refuse_reference(exc.reason, f"tick {m.tick}: {exc}")
+            return
+        self.reference_accepted += 1
+        self._refusing_references = False
+
+    def _refuse_reference(self, reason: str, text: str) -> None:
+        self.reference_rejected[reason] = self.reference_rejected.get(reason, 0) + 1
+        if not self._refusing_references:
+            self._refusing_references = True
+            log.warning("controller: refused a reference on controller/reference (%s): %s; keeping the last good "
+                        "one (further refusals are counted in the status until one is accepted)", reason, text)
+
+    def _watch_reference(self, k: int) -> None:
+        """Log and count the external reference going stale and coming back (seen at tick k)."""
+        if self.reference is None:
+            return
+        stale = self.reference.stale and self.reference.has_sample
+        if stale == self._reference_stale:
+            return
+        self._reference_stale = stale
+        if stale:
+            self.reference_stale_events += 1
+            log.warning("controller: the external reference is stale at tick %d (no sample for more than %g s): "
+                        "holding its last pose", k, self.service_params.reference_stale_after_s)
+        else:
+            log.info("controller: the external reference is back at tick %d", k)
+
     # -- the tracker watchdog
 
     def _watch_tracker(self, now_s: float) -> None:
@@ -272,7 +342,12 @@ class ControllerService(Service):
         x = pose.to_vector()
         if self.controller is None:
             if self.external_reference:
-                self.reference = StreamedReference(x)
+                p = self.service_params
+                self.reference = StreamedReference(x, stale_after_s=p.reference_stale_after_s,
+                                                   max_offset_m=p.reference_max_offset_m)
+                if self._pending_reference is not None:
+                    self._apply_reference(self._pending_reference)
+                    self._pending_reference = None
             # a controller (re)started mid-run takes over from the goal the servos hold
             held = self._applied_goal if k > 0 else None
             self.controller = make_controller(self.config, x, model=self.model, held_rad=held,
@@ -286,6 +361,7 @@ class ControllerService(Service):
             self.rejected_inputs += 1
             log.warning("controller: tick %d rejected: %s", k, exc)
             return
+        self._watch_reference(k)
         stamp = time.time_ns()
         payload = msg.encode(msg.ServoCommand(k, stamp, goal_rad=out.command_rad))
         self._command_pub.put(payload)
@@ -319,9 +395,20 @@ class ControllerService(Service):
             "tracker_stale_events": self.tracker_stale_events,
             "invalid_poses": self.invalid_poses,
             "rejected_inputs": self.rejected_inputs,
-            "rejected_messages": self.decode.rejected,
+            "rejected_messages": self.decode.rejected + self.reference_bad_messages,
             "published": {p.key: p.count for p in (self._command_pub, self._state_pub)},
+            "reference": self._reference_status(),
         }
+
+    def _reference_status(self) -> dict[str, Any]:
+        if not self.external_reference:
+            return {"source": "trajectory", "name": self.config.trajectory.name}
+        if self.reference is None or not self.reference.has_sample:
+            state = "none"  # holding the first pose
+        else:
+            state = "stale" if self.reference.stale else "live"
+        return {"source": "external", "state": state, "accepted": self.reference_accepted,
+                "rejected": dict(self.reference_rejected), "stale_events": self.reference_stale_events}
 
 def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
