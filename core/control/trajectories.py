@@ -322,6 +322,8 @@ class StreamedReference:
 
     #: samples kept: the newest one at or before the time last sampled, and those after it
     MAX_SAMPLES = 16
+    #: times are ticks times dt: k dt - j dt can miss (k - j) dt by an ulp, which must not decide staleness (s)
+    TIME_SLACK_S = 1e-9
 
     def __init__(self, hold_pose: np.ndarray, *, stale_after_s: float = 0.2, max_offset_m: float = math.inf) -> None:
         if not stale_after_s > 0:
@@ -375,7 +377,7 @@ class StreamedReference:
         del self._samples[:past[-1]]  # what is older than the sample in use is never used again
         t_j, pose, rate = self._samples[0]
         age = t_s - t_j
-        if age <= self.stale_after_s:
+        if age <= self.stale_after_s + self.TIME_SLACK_S:
             self.stale = False
             return pose + rate * age, rate.copy()
         self.stale = True

@@ -204,6 +204,8 @@ class ReferenceService(Service):
             if m is not None and m.command == "start":
                 self._new_run()
                 busy = True
+        if isinstance(self.source, LineFeed) and self.source.done:
+            self.finished = True  # the input ended and its last line went out
         payload = self._poses.take()
         if payload is None:
             return busy
