@@ -42,7 +42,7 @@ from common.topics import Topics
 from core.run.trace import Trace
 from services.viz.blueprint import make_blueprint
 from services.viz.logging import RunLogger
-from services.viz.service import VizParams, WebViewer, loopback_port, run_viz
+from services.viz.service import VizParams, WebViewer, loopback_port, rerun_binary, run_viz
 
 # the service writes no RRD footer by default (see services.viz.service); reading such a file is expected
 pytestmark = pytest.mark.filterwarnings("ignore:RRD file has no footer")
@@ -83,6 +83,20 @@ def read_times(path: Path, entity: str) -> dict[int, float]:
             data = chunk.to_record_batch().to_pydict()
             for k, t in zip(data["tick"], data["time"], strict=True):
                 out[int(k)] = t.total_seconds()
+    return out
+
+
+def read_stamps(path: Path, entity: str) -> dict[int, int]:
+    """tick -> the ``stamp`` timeline (ns since the epoch) of the rows of ``entity``."""
+    import pyarrow as pa
+
+    out: dict[int, int] = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path.lstrip("/") == entity and "stamp" in chunk.timeline_names:
+            batch = chunk.to_record_batch()
+            ticks = batch.column("tick").to_pylist()
+            stamps = batch.column("stamp").cast(pa.int64()).to_pylist()
+            out.update(zip(map(int, ticks), stamps, strict=True))
     return out
 
 
@@ -139,6 +153,12 @@ def mode_at(k: int) -> str:
 
 
 LATE_CORRECTION_TICK = 3  # its correction is published after pose 3 + D, the other pairing path
+STAMP_LAG_NS = 1_000_000  # the other messages of a tick are stamped 1 ms after its pose
+
+
+def pose_stamp_ns(k: int) -> int:
+    """The synthetic pose of tick k was made at this wall time: 7 ms per tick, from late 2023."""
+    return 1_700_000_000_000_000_000 + k * 7_000_000
 
 
 def messages(run: dict[str, np.ndarray]) -> list[tuple[str, bytes]]:
@@ -147,9 +167,11 @@ def messages(run: dict[str, np.ndarray]) -> list[tuple[str, bytes]]:
     late: list[tuple[str, bytes]] = []
     out.append((TOPICS.run_control, encode(RunControl(0, 0, command="start", run_id="run-1"))))
     for k in range(len(run["pose"])):
-        stamp = k * 20_000_000
+        # the producers' clock: not the run's time (a lockstep run goes faster), the pose made first
+        pose_stamp = pose_stamp_ns(k)
+        stamp = pose_stamp + STAMP_LAG_NS
         x, r = run["pose"][k], run["reference"][k]
-        out.append((TOPICS.pose, encode(Pose.from_vector(k, stamp, x))))
+        out.append((TOPICS.pose, encode(Pose.from_vector(k, pose_stamp, x))))
         correction = Correction(k, stamp, delta_pose=run["correction"][k], variance=np.full(6, 1e-6), healthy=True)
         corr = (TOPICS.correction, encode(correction))
         (late if k == LATE_CORRECTION_TICK else out).append(corr)
@@ -358,8 +380,51 @@ def test_servos_stats_mode_and_time(live_run):
     assert all(times[k] == pytest.approx(k * DT, abs=1e-9) for k in range(N))
 
 
-def test_blueprint_is_in_the_file(live_run):
-    assert len(RrdReader(live_run["rrd"]).blueprints()) == 1
+def test_the_stamp_timeline_is_the_messages_source_time(live_run):
+    """Each entity is on ``stamp`` at its message's stamp_ns (to the ns); what pairs messages at the stamp of
+    the pose of its tick; ``time`` stays the run's time k dt."""
+    rrd = live_run["rrd"]
+    for entity in ("world/tip/path", "xy/measured", "errors/tracking/xy_mm", "errors/modelling/xy_mm"):
+        stamps = read_stamps(rrd, entity)
+        assert stamps and all(t == pose_stamp_ns(k) for k, t in stamps.items()), entity
+    for entity in ("world/arm/backbone", "correction/x_mm", "world/reference/path", "servos/command/servo0_rad",
+                   "predictor/dictionary_size"):
+        stamps = read_stamps(rrd, entity)
+        assert sorted(stamps) == list(range(N)), entity
+        assert all(t == pose_stamp_ns(k) + STAMP_LAG_NS for k, t in stamps.items()), entity
+    times = read_times(rrd, "world/tip/path")
+    assert all(times[k] == pytest.approx(k * DT, abs=1e-9) for k in range(N))
+
+
+def eye_controls(rrd: Path) -> list[list[tuple[list[float], list[float]]]]:
+    """(look_target, position) of each view's EyeControls3D, per blueprint in the file (in file order)."""
+    reader = RrdReader(rrd)
+    out = []
+    for store in reader.blueprints():
+        eyes = []
+        for chunk in reader.stream(store=store):
+            data = chunk.to_record_batch().to_pydict()
+            if "EyeControls3D:look_target" in data:
+                eyes.append((data["EyeControls3D:look_target"][-1][0], data["EyeControls3D:position"][-1][0]))
+        out.append(eyes)
+    return out
+
+
+def test_the_blueprint_is_framed_on_the_first_pose(live_run):
+    """The file holds the blueprint sent at start (top view over the origin) and the one sent with the first pose:
+    the 3-D view looks at the first tip position, the top view straight down on its XY."""
+    first, framed = eye_controls(live_run["rrd"])
+    tip = live_run["run"]["pose"][0, :3].astype(np.float32)
+    assert [target for target, _ in first] == [[0.0, 0.0, 0.0]]
+    # the top view looks at z = 0, the 3-D view at the tip (z < 0 on this synthetic run)
+    targets = sorted(((np.array(t, np.float32), np.array(p, np.float32)) for t, p in framed), key=lambda tp: -tp[0][2])
+    (top_target, top_eye), (arm_target, arm_eye) = targets
+    np.testing.assert_array_equal(arm_target, tip)
+    np.testing.assert_array_equal(top_target, [tip[0], tip[1], 0.0])
+    np.testing.assert_array_equal(top_eye[:2], tip[:2])
+    # the eye distance that fits the frame's half width in half Rerun's 55 degree field of view
+    assert top_eye[2] == pytest.approx(0.07 / np.tan(np.radians(27.5)), rel=1e-6)
+    assert np.linalg.norm(arm_eye - arm_target) == pytest.approx(0.32, rel=1e-6)
 
 
 def test_the_live_file_has_no_footer_unless_asked(live_run, tmp_path):
@@ -576,6 +641,70 @@ def test_serve_binds_loopback_only(tmp_path):
         counters = stop_viz(thread, stop, result)
     assert counters.received == 0
     assert not _listen_addresses(web_port), "the web viewer outlived the service"
+
+
+def test_streams_to_a_running_rerun_viewer(tmp_path):
+    """--viewer: the run goes live to a Rerun gRPC server already running in another process - the ``rerun``
+    CLI of the wheel, as on a desktop, here told to save what it receives instead of opening a window - beside
+    the .rrd. What that process received is read back and compared with what was published."""
+    port = loopback_port()
+    received = tmp_path / "received.rrd"
+    viewer = subprocess.Popen([str(rerun_binary()), "--port", str(port), "--bind", "127.0.0.1", "--save",
+                               str(received)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 30.0
+        while not _listen_addresses(port):
+            assert viewer.poll() is None, viewer.communicate()
+            assert time.monotonic() < deadline, "rerun did not start listening"
+            time.sleep(0.05)
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        bus = MemoryBus()
+        pub = bus.session()
+        rrd = tmp_path / "beside.rrd"
+        thread, stop, result = start_viz(bus, VizParams(rrd_path=str(rrd), viewer_urls=(url,), dt_s=DT,
+                                                        delay_ticks=D))
+        assert pub.wait_alive([TOPICS.alive("viz")], 20.0), "viz never became alive"
+        assert query_config(pub)["urls"]["viewers"] == [url]
+        run = synthetic_run()
+        publishers: dict = {}
+        for key, payload in messages(run):
+            publishers.setdefault(key, pub.publisher(key)).put(payload)
+        wait_received(pub, len(messages(run)))
+        stop_viz(thread, stop, result)  # flushes and disconnects: everything is sent
+        viewer.terminate()
+        _, err = viewer.communicate(timeout=20)
+    finally:
+        if viewer.poll() is None:
+            viewer.kill()
+            viewer.communicate()
+    got = read_rrd(received)
+    exy = scalar_series(got, "errors/tracking/xy_mm")
+    e_mm = (run["pose"][:, :2] - run["reference"][:, :2]) * 1000.0
+    assert sorted(exy) == list(range(N))
+    np.testing.assert_allclose([exy[k] for k in range(N)], np.linalg.norm(e_mm, axis=1), rtol=1e-12)
+    tip = strips(got, "world/tip/path")
+    for k in range(1, N):
+        np.testing.assert_array_equal(tip[k][0], run["pose"][k - 1 : k + 1, :3].astype(np.float32))
+    backbone = strips(got, "world/arm/backbone")
+    np.testing.assert_array_equal(backbone[N - 1][0], run["shapes"][N - 1].astype(np.float32))
+    assert read_stamps(received, "world/tip/path") == {k: pose_stamp_ns(k) for k in range(N)}
+    # the same as the .rrd written beside it, entity by entity
+    assert got.keys() == read_rrd(rrd).keys()
+
+
+def test_a_viewer_that_is_not_there_fails_at_once():
+    port = loopback_port()  # nothing listens there
+    t0 = time.monotonic()
+    with pytest.raises(BusError, match="no Rerun viewer answers"):
+        run_viz(MemoryBus(), VizParams(viewer_urls=(f"rerun+http://127.0.0.1:{port}/proxy",)), threading.Event())
+    assert time.monotonic() - t0 < 5.0
+    for bad in ("http://127.0.0.1:9876/proxy", "rerun+http://127.0.0.1/proxy", "rerun+http://127.0.0.1:9876",
+                "rerun+http://127.0.0.1:99999/proxy"):
+        with pytest.raises(ConfigError, match="not like"):
+            VizParams(viewer_urls=(bad,))
+    with pytest.raises(ConfigError, match="IP address"):
+        VizParams(serve_bind="localhost")
 
 
 class DevTools:

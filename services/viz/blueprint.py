@@ -12,10 +12,23 @@
 
 Paths are drawn from one segment per tick (see :mod:`services.viz.logging`): their views show every
 tick up to the time cursor, while the arm's backbone stays latest-at (one shape, the current one).
+
+Framing. Left alone, Rerun frames a 3-D view on the bounds of everything in it: the 0.4 m arm became a tall
+bar with the 5 cm circle a smudge at its foot, and the top view (an eye at a fixed height over the origin)
+showed ~0.35 m across for a 0.1 m circle. Given the first pose (``centre_m``: the tip where the run starts,
+the centre of the trajectories), both views aim at it: the top view looks straight down on the tip's XY from
+the height at which :data:`FRAME_HALF_WIDTH_M` fills half the view's height, and the 3-D view looks at the
+tip from above and to the side at :data:`ARM_VIEW_DISTANCE_M`, so the tip path fills the middle of the view
+with the lower part of the arm above it. The viewer service sends the framed blueprint once the first pose
+has arrived (before that, the unframed one); dragging in a view changes it as usual.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
+import numpy as np
 import rerun.blueprint as rrb
 
 from services.viz.logging import (
@@ -33,9 +46,16 @@ from services.viz.logging import (
 )
 
 #: the timelines every entity is logged on (services.viz.logging)
-TIMELINES = ("tick", "time")
-#: how high above the XY plane the top view's eye sits (m); the arm's workspace is ~0.1-0.2 m wide
-TOP_VIEW_HEIGHT_M = 0.35
+TIMELINES = ("tick", "time", "stamp")
+#: half the height of the area the top view shows around the centre (m): the 5 cm circle and a margin
+FRAME_HALF_WIDTH_M = 0.07
+#: Rerun's 3-D eye: vertical field of view (its Eye::DEFAULT_FOV_Y, 55 degrees)
+EYE_FOV_Y_RAD = math.radians(55.0)
+#: the top view's eye height above the XY plane that shows FRAME_HALF_WIDTH_M above and below the centre
+TOP_VIEW_HEIGHT_M = FRAME_HALF_WIDTH_M / math.tan(EYE_FOV_Y_RAD / 2)
+#: the 3-D view's eye: how far from the tip and from which direction (x, y, z; above and to the side)
+ARM_VIEW_DISTANCE_M = 0.32
+ARM_VIEW_DIRECTION = (0.55, -0.75, 0.45)
 
 
 def history_ranges() -> list[rrb.VisibleTimeRange]:
@@ -53,22 +73,32 @@ def _series(name: str, paths: list[str]) -> rrb.TimeSeriesView:
     return rrb.TimeSeriesView(origin="/", contents=[f"+ /{p}" for p in paths], name=name)
 
 
-def make_blueprint() -> rrb.Blueprint:
-    """The default layout for a softsmith recording (live or from a Trace)."""
+def make_blueprint(centre_m: Sequence[float] | None = None) -> rrb.Blueprint:
+    """The default layout for a softsmith recording (live or from a Trace), framed on ``centre_m`` (x, y, z in
+    m: the first tip position) when it is given (module docstring)."""
     paths_up_to_cursor = rrb.VisibleTimeRanges(history_ranges())
+    arm_eye = None
+    cx, cy = 0.0, 0.0
+    if centre_m is not None:
+        c = np.asarray(centre_m, dtype=float)
+        direction = np.asarray(ARM_VIEW_DIRECTION) / np.linalg.norm(ARM_VIEW_DIRECTION)
+        arm_eye = rrb.EyeControls3D(position=tuple(c + ARM_VIEW_DISTANCE_M * direction), look_target=tuple(c),
+                                    eye_up=(0.0, 0.0, 1.0))
+        cx, cy = float(c[0]), float(c[1])
     arm_3d = rrb.Spatial3DView(
         origin="/world",
         contents=[f"+ /{BACKBONE}", f"+ /{TIP_PATH}", f"+ /{REFERENCE_PATH}"],
         name="arm, measured tip and reference (m)",
         # per-entity ranges: the paths grow, the backbone is the current shape only
         overrides={f"/{TIP_PATH}": paths_up_to_cursor, f"/{REFERENCE_PATH}": paths_up_to_cursor},
+        eye_controls=arm_eye,
     )
     xy_top = rrb.Spatial3DView(
         origin="/xy",
         name="XY plane: measured vs reference (m, top view)",
         time_ranges=history_ranges(),
         eye_controls=rrb.EyeControls3D(
-            position=(0.0, 0.0, TOP_VIEW_HEIGHT_M), look_target=(0.0, 0.0, 0.0), eye_up=(0.0, 1.0, 0.0)
+            position=(cx, cy, TOP_VIEW_HEIGHT_M), look_target=(cx, cy, 0.0), eye_up=(0.0, 1.0, 0.0)
         ),
         line_grid=rrb.LineGrid3D(visible=True, spacing=0.01),
     )

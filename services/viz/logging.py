@@ -1,8 +1,12 @@
 """Decoded bus messages -> Rerun entities (the viewer's data model; no bus, no sinks here).
 
-Every entity is logged at the *source* tick of the message it comes from, on two timelines: ``tick``
-(sequence, k) and ``time`` (duration, t_k = k * dt_s). Units are in the entity names; positions in
-``world/`` and ``xy/`` are metres, the errors and corrections millimetres.
+Every entity is logged at the *source* tick of the message it comes from, on three timelines: ``tick``
+(sequence, k), ``time`` (duration, t_k = k * dt_s: the run's time) and ``stamp`` (timestamp: the message's
+``stamp_ns``, its producer's wall clock when it made it - in lockstep that runs faster than ``time``, as the
+run does). What pairs two messages (the tracking and modelling errors, the actual change) is logged at the
+stamp of the pose of its tick, the measurement it is about (or, when no pose of that tick arrived, of the
+message that completed it). Units are in the entity names; positions in ``world/`` and ``xy/`` are metres,
+the errors and corrections millimetres.
 
 =====================================  ===================================================================
 entity                                 what, and at which tick
@@ -169,12 +173,14 @@ class RunLogger:
         self._pose_m: dict[int, np.ndarray] = {}  # tick -> measured position (3,)
         self._reference_m: dict[int, np.ndarray] = {}  # tick -> reference position (3,)
         self._correction: dict[int, np.ndarray] = {}  # tick j -> y_hat_j (6,)
+        self._stamp_ns: dict[int, int] = {}  # tick -> stamp_ns of its pose
         self._tracking_done: set[int] = set()
         self._modelling_done: set[int] = set()
         self._last_tip: tuple[int, np.ndarray] | None = None  # (tick, position) of the newest pose
         self._last_ref: tuple[int, np.ndarray] | None = None
         self._last_mode: str | None = None
         self._newest_tick = -1
+        self._stamp = 0  # stamp_ns of the message being logged
 
     # -- the one step: message -> entities
 
@@ -204,21 +210,27 @@ class RunLogger:
                     f"RunLogger.log: a {type(msg).__name__} on stream {key_kind!r}, "
                     f"which carries {expected.__name__}"
                 )
-        self._check_restart(msg.tick)
+        self._check_restart(msg.tick, msg.stamp_ns)
+        self._stamp = msg.stamp_ns  # of the message at hand: where a pair has no pose stamp
         handler(self, msg)
         self.logged[msg.TYPE] = self.logged.get(msg.TYPE, 0) + 1
 
     # -- helpers
 
-    def _at(self, tick: int) -> None:
+    def _at(self, tick: int, stamp_ns: int) -> None:
         self.recording.set_time("tick", sequence=tick)
         self.recording.set_time("time", duration=tick * self.dt_s)
+        self.recording.set_time("stamp", timestamp=np.datetime64(stamp_ns, "ns"))
 
-    def _check_restart(self, tick: int) -> None:
+    def _at_pose(self, tick: int) -> None:
+        """At tick ``tick`` and the stamp of its pose (that of the message at hand if no pose came)."""
+        self._at(tick, self._stamp_ns.get(tick, self._stamp))
+
+    def _check_restart(self, tick: int, stamp_ns: int) -> None:
         if tick < self._newest_tick - self.history_ticks:
             old = self._newest_tick
             self._new_run()
-            self._at(tick)
+            self._at(tick, stamp_ns)
             self.recording.log(RUN_EVENTS, rr.TextLog(f"ticks restarted: {old} -> {tick}", level="WARN"))
         if tick > self._newest_tick:
             self._newest_tick = tick
@@ -227,7 +239,7 @@ class RunLogger:
     def _prune(self) -> None:
         # amortised: drop old ticks only when a buffer has grown past twice the horizon
         horizon = self._newest_tick - self.history_ticks
-        for buf in (self._pose_m, self._reference_m, self._correction):
+        for buf in (self._pose_m, self._reference_m, self._correction, self._stamp_ns):
             if len(buf) > 2 * self.history_ticks:
                 for k in [k for k in buf if k < horizon]:
                     del buf[k]
@@ -247,7 +259,7 @@ class RunLogger:
         if tick in self._tracking_done or tick not in self._pose_m or tick not in self._reference_m:
             return
         ex, ey, exy = tracking_error_mm(self._pose_m[tick], self._reference_m[tick])
-        self._at(tick)
+        self._at_pose(tick)
         self._log_scalar(TRACKING["x"], ex)
         self._log_scalar(TRACKING["y"], ey)
         self._log_scalar(TRACKING["xy"], exy)
@@ -264,7 +276,7 @@ class RunLogger:
         ):
             return
         actual = self._pose_m[k] - self._pose_m[j]
-        self._at(j)
+        self._at_pose(j)
         self._log_scalar(ACTUAL_CHANGE["x"], actual[0] * M_TO_MM)
         self._log_scalar(ACTUAL_CHANGE["y"], actual[1] * M_TO_MM)
         self._log_scalar(MODELLING_XY, modelling_error_xy_mm(self._correction[j], actual))
@@ -278,7 +290,7 @@ class RunLogger:
         seg = self._segment(self._last_ref, tick, r)
         if self._last_ref is None or tick > self._last_ref[0]:
             self._last_ref = (tick, r)
-        self._at(tick)
+        self._at(tick, self._stamp)
         self.recording.log(REFERENCE_PATH, rr.LineStrips3D([seg], radii=LINE_RADIUS, colors=[REFERENCE_RGB]))
         self.recording.log(
             XY_REFERENCE, rr.LineStrips3D([_flat(seg)], radii=LINE_RADIUS, colors=[REFERENCE_RGB])
@@ -290,10 +302,11 @@ class RunLogger:
     def _pose(self, msg: Pose) -> None:
         k, p = msg.tick, np.array(msg.position_m, float)
         self._pose_m[k] = p
+        self._stamp_ns[k] = msg.stamp_ns
         seg = self._segment(self._last_tip, k, p)
         if self._last_tip is None or k > self._last_tip[0]:
             self._last_tip = (k, p)
-        self._at(k)
+        self._at(k, msg.stamp_ns)
         self.recording.log(TIP_PATH, rr.LineStrips3D([seg], radii=LINE_RADIUS, colors=[MEASURED_RGB]))
         self.recording.log(
             XY_MEASURED, rr.LineStrips3D([_flat(seg)], radii=LINE_RADIUS, colors=[MEASURED_RGB])
@@ -306,14 +319,14 @@ class RunLogger:
     def _correction_msg(self, msg: Correction) -> None:
         j = msg.tick
         self._correction[j] = np.array(msg.delta_pose, float)
-        self._at(j)
+        self._at(j, msg.stamp_ns)
         self._log_scalar(CORRECTION["x"], msg.delta_pose[0] * M_TO_MM)
         self._log_scalar(CORRECTION["y"], msg.delta_pose[1] * M_TO_MM)
         self._try_modelling(j)
 
     def _controller_state(self, msg: ControllerState) -> None:
         if msg.mode != self._last_mode:
-            self._at(msg.tick)
+            self._at(msg.tick, msg.stamp_ns)
             level = "INFO" if msg.mode in ("fresh", "baseline") else "WARN"
             self.recording.log(MODE, rr.TextLog(f"mode: {msg.mode}", level=level))
             self._last_mode = msg.mode
@@ -323,18 +336,18 @@ class RunLogger:
         self._log_reference(msg.tick, msg.pose)
 
     def _arm_shape(self, msg: ArmShape) -> None:
-        self._at(msg.tick)
+        self._at(msg.tick, msg.stamp_ns)
         self.recording.log(
             BACKBONE, rr.LineStrips3D([msg.points_m], radii=BACKBONE_RADIUS, colors=[BACKBONE_RGB])
         )
 
     def _predictor_stats(self, msg: PredictorStats) -> None:
-        self._at(msg.tick)
+        self._at(msg.tick, msg.stamp_ns)
         for field, path in PREDICTOR.items():
             self._log_scalar(path, getattr(msg, field))
 
     def _servos(self, kind: str, values: np.ndarray, tick: int) -> None:
-        self._at(tick)
+        self._at(tick, self._stamp)
         for i in range(N_SERVOS):
             self._log_scalar(servo_entity(kind, i), values[i])
 
@@ -354,7 +367,7 @@ class RunLogger:
             # a new run: do not pair its ticks with the previous run's (a message of the new run that
             # overtook its start message loses its pairing)
             self._new_run()
-        self._at(msg.tick)
+        self._at(msg.tick, msg.stamp_ns)
         self.recording.log(RUN_EVENTS, rr.TextLog(f"run {msg.run_id}: {msg.command} at tick {msg.tick}"))
 
     _HANDLERS = {

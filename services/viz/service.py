@@ -1,6 +1,8 @@
 """The viewer service: everything under ``softsmith/<robot>/`` -> a Rerun recording.
 
     softsmith viz --rrd runs/live.rrd                 (a file to open later: ``rerun runs/live.rrd``)
+    softsmith viz --viewer rerun+http://127.0.0.1:9876/proxy
+                                                      (live, to a Rerun viewer already open: ``rerun`` on a desktop)
     softsmith viz --serve --web-port 9090             (a live web viewer on http://127.0.0.1:9090)
 
 The loop drains one queue on ``Topics.all()``, decodes each payload with ``decode_any`` and hands it to
@@ -10,8 +12,13 @@ reason and logged once per reason; it never stops the service. The service decla
 token ``viz/alive`` (last, so "alive" means "ready") and answers ``viz/config`` queries with its
 parameters, counters and viewer URLs as JSON (read-only: a query with a payload gets an error reply).
 
-Sinks: a ``FileSink`` when ``rrd_path`` is set; with ``serve_grpc`` a ``GrpcServerSink`` bound to
-127.0.0.1 and a web viewer on 127.0.0.1.
+Sinks, any together: a ``FileSink`` when ``rrd_path`` is set; a ``GrpcSink`` (the SDK's gRPC client) per
+``viewer_urls`` entry - the usual Rerun workflow: ``rerun`` runs on a desktop and listens on
+``rerun+http://HOST:9876/proxy``, the logging process connects to it; with ``serve_grpc`` a ``GrpcServerSink``
+and a web viewer, bound to ``serve_bind`` (127.0.0.1 unless a lab network needs more; see
+docs/lab-deployment.md for the caveat and an SSH tunnel instead). A viewer URL is checked when the service
+starts: nothing listening there is an error at once, because rerun's client would otherwise buffer the whole
+run in memory for a viewer that never comes (and block ~5 s at exit; reference/middleware.md).
 
 Memory stays bounded for a service that runs for hours (what the 10-minute soak checks):
 
@@ -38,6 +45,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
+import ipaddress
 import json
 import logging
 import re
@@ -48,7 +56,7 @@ import sys
 import threading
 import time
 import urllib.parse
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,7 +66,7 @@ import rerun as rr
 from common.bus import Bus, BusConfig
 from common.bus.zenoh_bus import ZenohBus
 from common.errors import BusError, ConfigError, InputError, SoftsmithError
-from common.messages import MessageRejected, decode_any
+from common.messages import MessageRejected, Pose, decode_any
 from common.topics import Topics, check_name
 from services.viz.blueprint import make_blueprint
 from services.viz.logging import RunLogger
@@ -77,6 +85,31 @@ WRONG_TOPIC = "wrong_topic"  # a valid message on a key that carries another typ
 UNLOGGABLE = "unloggable"  # RunLogger refused it (no entity for the type)
 #: a memory size as rerun parses it: a positive amount with a unit, or a percentage of the RAM
 _MEMORY_LIMIT_RE = re.compile(r"[1-9][0-9]*(?:[KMGT]i?B|B|%)")
+#: a Rerun viewer's gRPC address, as the SDK's client takes it (with the port: it is checked at start)
+_VIEWER_URL_RE = re.compile(r"rerun(?:\+https?)?://(?P<host>\[[0-9A-Fa-f:.]+\]|[^/:\[\]]+):(?P<port>[0-9]{1,5})/proxy")
+#: how long the start-up check waits for a viewer's port to answer (s)
+VIEWER_CONNECT_TIMEOUT_S = 2.0
+
+
+def viewer_address(url: str) -> tuple[str, int]:
+    """(host, port) of a viewer URL ``rerun+http://HOST:PORT/proxy`` (also ``rerun://``, ``rerun+https://``);
+    ConfigError otherwise."""
+    m = _VIEWER_URL_RE.fullmatch(url) if isinstance(url, str) else None
+    if m is None or not 0 < int(m["port"]) <= 65535:
+        raise ConfigError(f"viewer URL {url!r} is not like rerun+http://HOST:PORT/proxy (what `rerun` prints when "
+                          "it starts; its default is rerun+http://127.0.0.1:9876/proxy)")
+    return m["host"].strip("[]"), int(m["port"])
+
+
+def check_viewer_listening(url: str, timeout_s: float = VIEWER_CONNECT_TIMEOUT_S) -> None:
+    """BusError unless something accepts a TCP connection at the viewer URL's host and port."""
+    host, port = viewer_address(url)
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return
+    except OSError as exc:
+        raise BusError(f"no Rerun viewer answers at {url} ({exc}): start one there first (`rerun` listens on "
+                       "port 9876 by default), or leave out --viewer") from exc
 
 
 @dataclass(frozen=True)
@@ -85,8 +118,10 @@ class VizParams:
 
     ``rrd_path``: write the recording there ("" = no file); ``rrd_footer``: end the file with Rerun's
     chunk manifest (faster random access, but memory grows with every chunk until the file is closed:
-    for short runs only). ``serve_grpc``: also serve it live on 127.0.0.1 (gRPC on ``grpc_port``, web
-    viewer on ``web_port``; 0 = a free port, reported in the log and the config query), keeping at most
+    for short runs only). ``viewer_urls``: stream it live to these running Rerun viewers
+    (``rerun+http://HOST:PORT/proxy``). ``serve_grpc``: also serve it live on ``serve_bind`` (an IP address;
+    gRPC on ``grpc_port``, web viewer on ``web_port``; 0 = a free port; the URL is printed, logged and in the
+    config query), keeping at most
     ``server_memory_limit`` (e.g. "256MiB", "5%" of the RAM) for viewers that connect late. ``dt_s``
     maps ticks to the time timeline, ``delay_ticks`` is D (modelling error), ``queue_capacity`` bounds
     the receive queue, ``history_ticks`` the pairing buffers.
@@ -94,7 +129,9 @@ class VizParams:
 
     rrd_path: str = ""
     rrd_footer: bool = False
+    viewer_urls: tuple[str, ...] = ()
     serve_grpc: bool = False
+    serve_bind: str = LOOPBACK
     server_memory_limit: str = "256MiB"
     grpc_port: int = 0
     web_port: int = 0
@@ -107,6 +144,17 @@ class VizParams:
     def __post_init__(self) -> None:
         if not isinstance(self.rrd_path, str):
             raise ConfigError(f"viz.rrd_path must be a string, got {self.rrd_path!r}")
+        if not isinstance(self.viewer_urls, tuple):
+            raise ConfigError(f"viz.viewer_urls must be a tuple of URLs, got {self.viewer_urls!r}")
+        for url in self.viewer_urls:
+            viewer_address(url)
+        if len(set(self.viewer_urls)) != len(self.viewer_urls):
+            raise ConfigError(f"viz.viewer_urls: a viewer given twice in {list(self.viewer_urls)}")
+        try:
+            ipaddress.ip_address(self.serve_bind)
+        except ValueError as exc:
+            raise ConfigError(f"viz.serve_bind must be an IP address (127.0.0.1, 0.0.0.0, ...), got "
+                              f"{self.serve_bind!r}") from exc
         for name in ("rrd_footer", "serve_grpc"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"viz.{name} must be true/false, got {getattr(self, name)!r}")
@@ -155,34 +203,58 @@ class VizCounters:
 # serving on loopback
 
 
-def loopback_port(port: int = 0) -> int:
-    """``port`` if it is free on 127.0.0.1 (BusError otherwise), or a free one for 0.
+def free_port_on(bind: str, port: int = 0) -> int:
+    """``port`` if it is free on the address ``bind`` (BusError otherwise), or a free one for 0.
 
     The port is released before the server binds it; another process could take it in between.
     """
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    family = socket.AF_INET6 if ipaddress.ip_address(bind).version == 6 else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
         try:
-            s.bind((LOOPBACK, port))
+            s.bind((bind, port))
         except OSError as exc:
-            raise BusError(f"port {port} on {LOOPBACK} is not free: {exc}") from exc
+            raise BusError(f"port {port} on {bind} is not free: {exc}") from exc
         return int(s.getsockname()[1])
 
 
-def _listening(port: int) -> bool:
+def loopback_port(port: int = 0) -> int:
+    """:func:`free_port_on` 127.0.0.1."""
+    return free_port_on(LOOPBACK, port)
+
+
+def advertised_host(bind: str) -> str:
+    """The host a browser is told to use for a server bound to ``bind``: the address itself, or this machine's
+    name for a wildcard bind (0.0.0.0, ::), which no client can connect to."""
+    address = ipaddress.ip_address(bind)
+    if address.is_unspecified:
+        return socket.getfqdn()
+    return f"[{bind}]" if address.version == 6 else bind
+
+
+def _connect_host(bind: str) -> str:
+    """Where this process reaches a server bound to ``bind`` (loopback for a wildcard bind)."""
+    address = ipaddress.ip_address(bind)
+    if address.is_unspecified:
+        return "::1" if address.version == 6 else LOOPBACK
+    return bind
+
+
+def _listening(host: str, port: int) -> bool:
     try:
-        with socket.create_connection((LOOPBACK, port), timeout=0.2):
+        with socket.create_connection((host, port), timeout=0.2):
             return True
     except OSError:
         return False
 
 
-def _wait_listening(port: int, what: str, alive: Any = None) -> None:
+def _wait_listening(bind: str, port: int, what: str, alive: Any = None) -> None:
+    host = _connect_host(bind)
     deadline = time.monotonic() + SERVE_TIMEOUT_S
-    while not _listening(port):
+    while not _listening(host, port):
         if alive is not None and not alive():
-            raise BusError(f"{what} exited before listening on {LOOPBACK}:{port}")
+            raise BusError(f"{what} exited before listening on {bind}:{port}")
         if time.monotonic() > deadline:
-            raise BusError(f"{what} is not listening on {LOOPBACK}:{port} after {SERVE_TIMEOUT_S:g} s")
+            raise BusError(f"{what} is not listening on {bind}:{port} after {SERVE_TIMEOUT_S:g} s")
         time.sleep(0.05)
 
 
@@ -198,23 +270,25 @@ def rerun_binary() -> Path:
 
 
 class WebViewer:
-    """The Rerun web viewer served on 127.0.0.1:``port``, showing the gRPC server at ``grpc_url``."""
+    """The Rerun web viewer served on ``bind``:``port``, showing the gRPC server at ``grpc_url`` (the browser
+    connects to that URL itself, so it must be one the browser can reach)."""
 
-    def __init__(self, grpc_url: str, port: int):
+    def __init__(self, grpc_url: str, port: int, bind: str = LOOPBACK):
         self.grpc_url = grpc_url
         self.port = port
+        self.bind = bind
         cmd = [
             str(rerun_binary()),
             "--serve-web",
             "--bind",
-            LOOPBACK,
+            bind,
             "--web-viewer-port",
             str(port),
             grpc_url,
         ]
         self._proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
         try:
-            _wait_listening(port, "the rerun web viewer", alive=lambda: self._proc.poll() is None)
+            _wait_listening(bind, port, "the rerun web viewer", alive=lambda: self._proc.poll() is None)
         except BusError:
             self.stop()
             raise
@@ -222,7 +296,8 @@ class WebViewer:
     @property
     def url(self) -> str:
         """The address to open in a browser (it connects the viewer to the gRPC server)."""
-        return f"http://{LOOPBACK}:{self.port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
+        host = advertised_host(self.bind)
+        return f"http://{host}:{self.port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
 
     @property
     def pid(self) -> int:
@@ -257,6 +332,7 @@ class _Viz:
         self.urls: dict[str, str] = {}
         self._warned: set[str] = set()
         self.logger: RunLogger | None = None
+        self.framed = False  # the blueprint framed on the first pose was sent
 
     def reject(self, reason: str, key: str, text: str) -> None:
         self.counters.rejected[reason] = self.counters.rejected.get(reason, 0) + 1
@@ -292,6 +368,10 @@ class _Viz:
                 self.reject(UNLOGGABLE, key, str(exc))
                 continue
             self.counters.logged += 1
+            if not self.framed and isinstance(msg, Pose):
+                self.framed = True
+                self.logger.recording.send_blueprint(make_blueprint(msg.position_m), make_active=True,
+                                                     make_default=True)
 
     def answer_config(self, payload: bytes | None) -> bytes:
         if payload:
@@ -306,17 +386,21 @@ class _Viz:
         ).encode()
 
 
-def run_viz(bus: Bus, params: VizParams, stop: threading.Event) -> VizCounters:
+def run_viz(bus: Bus, params: VizParams, stop: threading.Event,
+            announce: Callable[[str], None] | None = None) -> VizCounters:
     """Log everything under ``softsmith/<robot>/`` to the sinks of ``params`` until ``stop`` is set.
 
-    Set-up order: sinks and blueprint, web viewer, receive queue, config queryable, then the
-    ``viz/alive`` token (so a live token means ready). After ``stop`` the queue is drained once more,
-    the recording flushed and disconnected, the web viewer stopped. Returns the counters.
-    ConfigError when there is nothing to write to (no ``rrd_path`` and no ``serve_grpc``); BusError
-    when a port is taken or the viewer does not start.
+    Set-up order: viewers checked, sinks and blueprint, web viewer (its URL given to ``announce``, e.g.
+    printed on the console), receive queue, config queryable, then the ``viz/alive`` token (so a live token
+    means ready). The first pose re-sends the blueprint framed on it (:func:`make_blueprint`). After ``stop``
+    the queue is drained once more, the recording flushed and disconnected, the web viewer stopped. Returns
+    the counters. ConfigError when there is nothing to write to (no ``rrd_path``, viewer or ``serve_grpc``);
+    BusError when a viewer does not answer, a port is taken or the web viewer does not start.
     """
-    if not params.rrd_path and not params.serve_grpc:
-        raise ConfigError("viz: nothing to show to: give an .rrd path (--rrd FILE) and/or --serve")
+    if not params.rrd_path and not params.serve_grpc and not params.viewer_urls:
+        raise ConfigError("viz: nothing to show to: give an .rrd path (--rrd FILE), --viewer URL and/or --serve")
+    for url in params.viewer_urls:
+        check_viewer_listening(url)
     state = _Viz(bus, params)
     recording = rr.RecordingStream(f"softsmith-{params.robot}")
     web: WebViewer | None = None
@@ -328,20 +412,25 @@ def run_viz(bus: Bus, params: VizParams, stop: threading.Event) -> VizCounters:
             path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(path, write_footer=params.rrd_footer))
             state.urls["rrd"] = str(path)
+        for url in params.viewer_urls:
+            sinks.append(rr.GrpcSink(url))
+        if params.viewer_urls:
+            state.urls["viewers"] = list(params.viewer_urls)
         grpc_port = 0
+        bind = params.serve_bind
         if params.serve_grpc:
-            grpc_port = loopback_port(params.grpc_port)
-            server = rr.GrpcServerSink(
-                bind_ip=LOOPBACK, port=grpc_port, server_memory_limit=params.server_memory_limit
-            )
+            grpc_port = free_port_on(bind, params.grpc_port)
+            server = rr.GrpcServerSink(bind_ip=bind, port=grpc_port, server_memory_limit=params.server_memory_limit)
             sinks.append(server)
-            state.urls["grpc"] = server.uri
+            state.urls["grpc"] = f"rerun+http://{advertised_host(bind)}:{grpc_port}/proxy"
         recording.set_sinks(*sinks, default_blueprint=make_blueprint())
         if params.serve_grpc:
-            _wait_listening(grpc_port, "the rerun gRPC server")
-            web = WebViewer(state.urls["grpc"], loopback_port(params.web_port))
+            _wait_listening(bind, grpc_port, "the rerun gRPC server")
+            web = WebViewer(state.urls["grpc"], free_port_on(bind, params.web_port), bind)
             state.urls["web"] = web.url
             log.info("viz: web viewer at %s", web.url)
+            if announce is not None:
+                announce(web.url)
         state.logger = RunLogger(
             recording, dt_s=params.dt_s, delay_ticks=params.delay_ticks, history_ticks=params.history_ticks
         )
@@ -395,7 +484,18 @@ def add_viz_arguments(parser: argparse.ArgumentParser) -> None:
         help="end the .rrd with rerun's chunk manifest (memory grows with the run: short runs only)",
     )
     parser.add_argument(
-        "--serve", action="store_true", help=f"serve a live web viewer (and its gRPC server) on {LOOPBACK}"
+        "--viewer", action="append", default=[], metavar="URL",
+        help="stream live to a Rerun viewer that is already running, e.g. rerun+http://127.0.0.1:9876/proxy "
+        "(what `rerun` prints when it starts; repeatable; beside or instead of --rrd)",
+    )
+    parser.add_argument(
+        "--serve", action="store_true",
+        help="serve a live web viewer (and its gRPC server) on --bind; its URL is printed on stdout",
+    )
+    parser.add_argument(
+        "--bind", default=LOOPBACK, metavar="ADDR",
+        help=f"--serve: the address to listen on (default {LOOPBACK}; 0.0.0.0 opens it to the network: "
+        "read docs/lab-deployment.md first)",
     )
     parser.add_argument(
         "--grpc-port", type=int, default=0, metavar="N", help="gRPC port (default: a free one)"
@@ -426,7 +526,9 @@ def viz(args: argparse.Namespace) -> int:
     params = VizParams(
         rrd_path=args.rrd,
         rrd_footer=args.rrd_footer,
+        viewer_urls=tuple(args.viewer),
         serve_grpc=args.serve,
+        serve_bind=args.bind,
         server_memory_limit=args.server_memory_limit,
         grpc_port=args.grpc_port,
         web_port=args.web_port,
@@ -445,7 +547,8 @@ def viz(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         with ZenohBus(config) as bus:
-            counters = run_viz(bus, params, stop)
+            counters = run_viz(bus, params, stop, announce=lambda url: print(f"viz: web viewer at {url}",
+                                                                               flush=True))
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
