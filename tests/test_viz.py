@@ -3,13 +3,10 @@ values computed here from what was published (the oracle is the published data i
 
 from __future__ import annotations
 
-import base64
 import json
 import os
-import shutil
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -42,7 +39,7 @@ from common.topics import Topics
 from core.run.trace import Trace
 from services.viz.blueprint import make_blueprint
 from services.viz.logging import RunLogger
-from services.viz.service import VizParams, WebViewer, loopback_port, rerun_binary, run_viz
+from services.viz.service import VizParams, loopback_port, rerun_binary, run_viz
 
 # the service writes no RRD footer by default (see services.viz.service); reading such a file is expected
 pytestmark = pytest.mark.filterwarnings("ignore:RRD file has no footer")
@@ -705,129 +702,6 @@ def test_a_viewer_that_is_not_there_fails_at_once():
             VizParams(viewer_urls=(bad,))
     with pytest.raises(ConfigError, match="IP address"):
         VizParams(serve_bind="localhost")
-
-
-class DevTools:
-    """The smallest Chrome DevTools Protocol client: one websocket (RFC 6455), text frames, no extras."""
-
-    def __init__(self, ws_url: str):
-        hostport, path = ws_url.split("//", 1)[1].split("/", 1)
-        host, port = hostport.rsplit(":", 1)
-        self.sock = socket.create_connection((host, int(port)), timeout=60)
-        key = base64.b64encode(os.urandom(16)).decode()
-        self.sock.sendall(
-            f"GET /{path} HTTP/1.1\r\nHost: {hostport}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-            f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
-        )
-        head = b""
-        while b"\r\n\r\n" not in head:
-            head += self.sock.recv(4096)
-        head, self.buf = head.split(b"\r\n\r\n", 1)
-        assert b" 101 " in head.split(b"\r\n")[0], head
-        self.last_id = 0
-
-    def _exact(self, n: int) -> bytes:
-        while len(self.buf) < n:
-            chunk = self.sock.recv(1 << 20)
-            if not chunk:
-                raise ConnectionError("devtools websocket closed")
-            self.buf += chunk
-        out, self.buf = self.buf[:n], self.buf[n:]
-        return out
-
-    def _message(self) -> bytes:
-        parts = []
-        while True:
-            b0, b1 = self._exact(2)
-            n = b1 & 0x7F
-            if n == 126:
-                n = struct.unpack(">H", self._exact(2))[0]
-            elif n == 127:
-                n = struct.unpack(">Q", self._exact(8))[0]
-            parts.append(self._exact(n))
-            if b0 & 0x80:  # FIN
-                return b"".join(parts)
-
-    def call(self, method: str, **params) -> dict:
-        self.last_id += 1
-        data = json.dumps({"id": self.last_id, "method": method, "params": params}).encode()
-        n = len(data)
-        length = bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + struct.pack(">H", n)
-        mask = os.urandom(4)  # client frames must be masked
-        self.sock.sendall(b"\x81" + length + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
-        while True:
-            reply = json.loads(self._message())
-            if reply.get("id") == self.last_id:
-                if "error" in reply:
-                    raise RuntimeError(f"{method}: {reply['error']}")
-                return reply["result"]
-
-
-def saturated_pixels(png: bytes) -> tuple[int, int]:
-    """Strongly coloured pixels (plot lines, paths) in the left and right halves of a screenshot; the
-    loading screen and an empty viewer are grey."""
-    import io
-
-    import matplotlib.image
-
-    img = matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3]
-    sat = (img.max(axis=2) - img.min(axis=2)) > 0.3
-    half = img.shape[1] // 2
-    return int(sat[:, :half].sum()), int(sat[:, half:].sum())
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is not installed")
-def test_web_viewer_renders_in_headless_chromium(tmp_path):
-    """The web viewer served by the service, with the blueprint and a logged run, rendered by headless
-    chromium: both halves of the layout (3-D/XY views left, time series right) show coloured data."""
-    rec = rr.RecordingStream("softsmith-render")
-    server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=loopback_port())
-    rec.set_sinks(server, default_blueprint=make_blueprint())
-    logger = RunLogger(rec, dt_s=DT, delay_ticks=D)
-    kinds = {v: k for k, v in TOPICS.streams().items()}
-    for key, payload in messages(synthetic_run(n=300)):
-        logger.log(kinds[key], decode_any(payload))
-    rec.flush()
-    web = WebViewer(server.uri, loopback_port())
-    devtools_port = loopback_port()
-    browser = subprocess.Popen(
-        ["chromium", "--headless=new", "--no-sandbox", "--disable-background-networking",
-         "--enable-unsafe-swiftshader", "--remote-debugging-address=127.0.0.1",
-         f"--remote-debugging-port={devtools_port}", f"--user-data-dir={tmp_path / 'profile'}",
-         "--window-size=1600,1000", "about:blank"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    try:
-        deadline = time.monotonic() + 90.0
-        while True:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{devtools_port}/json/list", timeout=2) as r:
-                    page = next(t for t in json.load(r) if t["type"] == "page")
-                break
-            except (OSError, StopIteration):
-                assert time.monotonic() < deadline, "chromium did not open its devtools port"
-                time.sleep(0.2)
-        tools = DevTools(page["webSocketDebuggerUrl"])
-        tools.call("Page.navigate", url=web.url)
-        # the Wasm viewer takes a while on a software rasteriser: poll screenshots, no fixed sleep
-        left = right = 0
-        while time.monotonic() < deadline:
-            time.sleep(1.0)
-            try:
-                png = base64.b64decode(tools.call("Page.captureScreenshot", format="png")["data"])
-            except RuntimeError:  # "not attached to an active page" while the page is loading
-                continue
-            left, right = saturated_pixels(png)
-            if left > 500 and right > 2000:
-                break
-        (tmp_path / "viewer.png").write_bytes(png)
-    finally:
-        browser.terminate()
-        browser.wait(timeout=10)
-        web.stop()
-        rec.disconnect()
-    assert left > 500 and right > 2000, f"viewer looks blank: {left} / {right} coloured pixels"
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -53,9 +53,11 @@ FRAME_HALF_WIDTH_M = 0.07
 EYE_FOV_Y_RAD = math.radians(55.0)
 #: the top view's eye height above the XY plane that shows FRAME_HALF_WIDTH_M above and below the centre
 TOP_VIEW_HEIGHT_M = FRAME_HALF_WIDTH_M / math.tan(EYE_FOV_Y_RAD / 2)
-#: the 3-D view's eye: how far from the tip and from which direction (x, y, z; above and to the side)
-ARM_VIEW_DISTANCE_M = 0.32
-ARM_VIEW_DIRECTION = (0.55, -0.75, 0.45)
+#: the 3-D view's eye: where it looks (this far above the first tip position, so the lower arm shows above
+#: the circle), from how far and from which direction (x, y, z: to the side and ~35 degrees above)
+ARM_VIEW_TARGET_ABOVE_TIP_M = 0.03
+ARM_VIEW_DISTANCE_M = 0.2
+ARM_VIEW_DIRECTION = (0.55, -0.7, 0.63)
 
 
 def history_ranges() -> list[rrb.VisibleTimeRange]:
@@ -82,8 +84,9 @@ def make_blueprint(centre_m: Sequence[float] | None = None) -> rrb.Blueprint:
     if centre_m is not None:
         c = np.asarray(centre_m, dtype=float)
         direction = np.asarray(ARM_VIEW_DIRECTION) / np.linalg.norm(ARM_VIEW_DIRECTION)
-        arm_eye = rrb.EyeControls3D(position=tuple(c + ARM_VIEW_DISTANCE_M * direction), look_target=tuple(c),
-                                    eye_up=(0.0, 0.0, 1.0))
+        target = c + np.array([0.0, 0.0, ARM_VIEW_TARGET_ABOVE_TIP_M])
+        arm_eye = rrb.EyeControls3D(position=tuple(target + ARM_VIEW_DISTANCE_M * direction),
+                                    look_target=tuple(target), eye_up=(0.0, 0.0, 1.0))
         cx, cy = float(c[0]), float(c[1])
     arm_3d = rrb.Spatial3DView(
         origin="/world",
@@ -134,5 +137,8 @@ def make_blueprint(centre_m: Sequence[float] | None = None) -> rrb.Blueprint:
             ),
             column_shares=[2, 3],
         ),
+        # a live run is watched at its newest tick (a viewer that connects late, or a file opened after the
+        # run, starts at the end too; the time panel scrubs back)
+        rrb.TimePanel(timeline="time", play_state="following", state="collapsed"),
         collapse_panels=True,
     )
