@@ -37,7 +37,7 @@ from common.messages import (
 )
 from common.topics import Topics
 from core.run.trace import Trace
-from services.viz.blueprint import make_blueprint
+from services.viz.blueprint import ARM_VIEW_DISTANCE_M, ARM_VIEW_TARGET_ABOVE_TIP_M, make_blueprint
 from services.viz.logging import RunLogger
 from services.viz.service import VizParams, loopback_port, rerun_binary, run_viz
 
@@ -416,12 +416,13 @@ def test_the_blueprint_is_framed_on_the_first_pose(live_run):
     # the top view looks at z = 0, the 3-D view at the tip (z < 0 on this synthetic run)
     targets = sorted(((np.array(t, np.float32), np.array(p, np.float32)) for t, p in framed), key=lambda tp: -tp[0][2])
     (top_target, top_eye), (arm_target, arm_eye) = targets
-    np.testing.assert_array_equal(arm_target, tip)
+    np.testing.assert_allclose(arm_target, tip + [0.0, 0.0, ARM_VIEW_TARGET_ABOVE_TIP_M], rtol=0, atol=1e-7)
+    assert np.linalg.norm(arm_eye - arm_target) == pytest.approx(ARM_VIEW_DISTANCE_M, rel=1e-6)
+    assert arm_eye[2] > arm_target[2]  # from above
     np.testing.assert_array_equal(top_target, [tip[0], tip[1], 0.0])
     np.testing.assert_array_equal(top_eye[:2], tip[:2])
-    # the eye distance that fits the frame's half width in half Rerun's 55 degree field of view
+    # the eye height that fits 7 cm each side of the centre in half Rerun's 55 degree field of view
     assert top_eye[2] == pytest.approx(0.07 / np.tan(np.radians(27.5)), rel=1e-6)
-    assert np.linalg.norm(arm_eye - arm_target) == pytest.approx(0.32, rel=1e-6)
 
 
 def test_the_live_file_has_no_footer_unless_asked(live_run, tmp_path):
