@@ -86,7 +86,8 @@ class ControllerServiceParams:
     normal values) only catch a model whose uncertainty has blown up. ``tracker_timeout_s``: no valid
     pose for this long (real time) = the tracker is stale.
 
-    External reference (``--external-reference``): a sample older than ``reference_stale_after_s`` (run time,
+    ``external_reference``: follow the ``controller/reference`` stream instead of the configured trajectory
+    (``--external-reference`` is an alias). A sample older than ``reference_stale_after_s`` (run time,
     ticks x dt) is stale and its pose held; samples farther than ``reference_max_offset_m`` from the run's
     first pose - or whose rate would carry them there before they go stale - are refused. The default 0.1 m is
     twice the paper's 5 cm circle; the simulated arm's servo limits allow about that much.
@@ -98,6 +99,7 @@ class ControllerServiceParams:
     max_position_std_m: float = 0.015
     max_rotation_std_rad: float = 0.1
     tracker_timeout_s: float = 0.1
+    external_reference: bool = False
     reference_stale_after_s: float = 0.2
     reference_max_offset_m: float = 0.1
 
@@ -121,7 +123,7 @@ class ControllerService(Service):
         *,
         lockstep: bool,
         topics: Topics,
-        external_reference: bool = False,
+        external_reference: bool | None = None,
         model: SindyModel | None = None,
         params: ControllerServiceParams | None = None,
     ) -> None:
@@ -130,7 +132,9 @@ class ControllerService(Service):
         self.gain = gain_of(config)
         self.lockstep = lockstep
         self.use_predictor = config.predictor.enabled
-        self.external_reference = external_reference
+        # None: the config's controller_service.external_reference
+        self.external_reference = (self.service_params.external_reference if external_reference is None
+                                   else external_reference)
         self.dt_s = config.arm.dt_s
         self.model = model or load_model(config)
         self.u_init = initial_command_rad(config)
@@ -414,7 +418,8 @@ def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
     add_run_flags(parser, ("method", "gain"))
     parser.add_argument("--external-reference", action="store_true",
-                        help="follow the controller/reference stream instead of the configured trajectory")
+                        help="follow the controller/reference stream instead of the configured trajectory; "
+                        "alias of controller_service.external_reference = true")
 
 
 def controller(args: argparse.Namespace) -> int:
@@ -423,5 +428,5 @@ def controller(args: argparse.Namespace) -> int:
     return serve_args(
         args,
         lambda bus: ControllerService(bus, config, lockstep=args.lockstep, topics=topics,
-                                      external_reference=args.external_reference, params=params),
+                                      external_reference=True if args.external_reference else None, params=params),
     )
