@@ -44,7 +44,7 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from pathlib import Path
 from typing import IO, Any, TextIO
 
@@ -176,7 +176,7 @@ class ReferenceService(Service):
         if isinstance(source, list) and not source:
             raise ConfigError("reference: an empty list of positions")
         self.source = source
-        self._rows: Iterator[np.ndarray] | None = iter(source) if isinstance(source, list) else None
+        self._next_row = 0  # --csv: the row the next tick takes
         self.decode = msg.DecodeCounter()
         self._poses = bus.latest(topics.pose)
         self._control = bus.queue(topics.run_control, 64)
@@ -198,6 +198,8 @@ class ReferenceService(Service):
         self._last_point: tuple[int, np.ndarray] | None = None  # (tick, position) of the previous point sent
 
     def poll(self, now_s: float) -> bool:
+        if self.finished:  # the input is used up: the loop is ending
+            return False
         busy = False
         for _key, payload in self._control.drain():
             m = self.decode.decode(payload, msg.RunControl)
@@ -251,10 +253,11 @@ class ReferenceService(Service):
         log.info("reference: %s from tick %d, centre %s m", self.kind, pose.tick + 1, np.round(centre[:3], 4).tolist())
 
     def _next_point(self) -> np.ndarray | None:
-        if self._rows is not None:
-            point = next(self._rows, None)
-            if point is None:
-                self.finished = True
+        if isinstance(self.source, list):
+            point = self.source[self._next_row]
+            self._next_row += 1
+            if self._next_row == len(self.source):
+                self.finished = True  # the last row is out: the loop ends after this pass
             return point
         assert isinstance(self.source, LineFeed)
         point = self.source.take()
