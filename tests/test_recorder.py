@@ -334,3 +334,20 @@ def test_a_lockstep_recording_replays_at_the_run_speed(tick_recording):
     elapsed_s = time.monotonic() - t0
     assert 99 * 0.02 / speed - 0.005 <= elapsed_s < 99 * 0.02 / speed + 1.0
     assert got.drain() == sent
+
+
+def test_a_message_packed_another_way_is_kept_as_it_travelled(tmp_path):
+    """A valid message whose msgpack is not the canonical packing (single floats here) decodes, but its JSON
+    would not give these bytes back: it is stored raw and read back byte for byte."""
+    canonical = m.encode(m.ServoCommand(4, 5, goal_rad=np.full(6, 0.5)))
+    single = msgpack.packb(msgpack.unpackb(canonical), use_single_float=True)
+    assert single != canonical and m.decode(single, m.ServoCommand) == m.decode(canonical, m.ServoCommand)
+    path = tmp_path / "x.mcap"
+    with McapRecorder(path) as rec:
+        rec.write(T.servo_command, canonical, 1)
+        rec.write(T.servo_command, single, 2)
+        assert rec.raw_written == {T.servo_command: 1}
+    assert list(read_mcap(path)) == [(T.servo_command, 1, canonical), (T.servo_command, 2, single)]
+    with path.open("rb") as fh:
+        encodings = [c.message_encoding for _, c, _ in make_reader(fh).iter_messages(log_time_order=False)]
+    assert encodings == ["json", "application/octet-stream"]

@@ -69,11 +69,18 @@ DECODE = object()
 
 def json_of(payload: bytes, message: Message | None) -> bytes | None:
     """The JSON text of a payload whose decoded message is ``message``, if the JSON gives the payload back byte
-    for byte when repacked; else None (not a message, or a msgpack packing that is not the canonical one)."""
+    for byte when repacked; else None (not a message, or a msgpack packing that is not the canonical one).
+
+    Why checking the repacked map suffices: JSON writes every value of a decoded message exactly (strings,
+    integers, and floats as their shortest round-trip repr; NaN/Inf cannot be in one), so the JSON loads back
+    to the same map, and msgpack's packing of that map is this payload iff the payload was packed canonically
+    (``common.messages.encode`` always is). Cheaper than loading the JSON back, on a path taken per message."""
     if message is None:
         return None
-    text = json.dumps(msgpack.unpackb(payload, raw=False), separators=(",", ":")).encode()
-    return text if msgpack.packb(json.loads(text), use_bin_type=True) == bytes(payload) else None
+    wire = msgpack.unpackb(payload, raw=False)
+    if msgpack.packb(wire, use_bin_type=True) != bytes(payload):
+        return None
+    return json.dumps(wire, separators=(",", ":"), allow_nan=False).encode()
 
 
 class McapRecorder:
