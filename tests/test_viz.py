@@ -394,7 +394,7 @@ def test_the_stamp_timeline_is_the_messages_source_time(live_run):
 
 
 def eye_controls(rrd: Path) -> list[list[tuple[list[float], list[float]]]]:
-    """(look_target, position) of each view's EyeControls3D, per blueprint in the file (in file order)."""
+    """(look_target, position) of each view's EyeControls3D, per blueprint in the file."""
     reader = RrdReader(rrd)
     out = []
     for store in reader.blueprints():
@@ -410,7 +410,10 @@ def eye_controls(rrd: Path) -> list[list[tuple[list[float], list[float]]]]:
 def test_the_blueprint_is_framed_on_the_first_pose(live_run):
     """The file holds the blueprint sent at start (top view over the origin) and the one sent with the first pose:
     the 3-D view looks at the first tip position, the top view straight down on its XY."""
-    first, framed = eye_controls(live_run["rrd"])
+    blueprints = eye_controls(live_run["rrd"])  # (the reader does not list them in file order)
+    first = next(eyes for eyes in blueprints if len(eyes) == 1)  # only the top view's eye is set
+    framed = next(eyes for eyes in blueprints if len(eyes) == 2)
+    assert len(blueprints) == 2
     tip = live_run["run"]["pose"][0, :3].astype(np.float32)
     assert [target for target, _ in first] == [[0.0, 0.0, 0.0]]
     # the top view looks at z = 0, the 3-D view at the tip (z < 0 on this synthetic run)

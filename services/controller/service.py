@@ -171,7 +171,6 @@ class ControllerService(Service):
         self.invalid_poses = 0
         self._pending_reference: msg.Reference | None = None  # the newest sample before the first pose
         self.reference_accepted = 0
-        self.reference_bad_messages = 0
         self.reference_rejected: dict[str, int] = {}
         self.reference_stale_events = 0
         self._refusing_references = False  # in a run of refusals: logged once
@@ -260,11 +259,11 @@ class ControllerService(Service):
     # -- the external reference
 
     def _take_reference(self, payload: bytes) -> None:
-        try:
-            m = msg.decode(payload, msg.Reference)
-        except msg.MessageRejected as exc:
-            self.reference_bad_messages += 1  # also counted in rejected_messages, with every other bad message
-            self._refuse_reference(exc.reason, f"not a valid Reference message: {exc}")
+        before = dict(self.decode.counts)
+        m = self.decode.decode(payload, msg.Reference)  # counted with every other bad message too
+        if m is None:
+            reason = next((r for r, n in self.decode.counts.items() if n > before.get(r, 0)), "garbage")
+            self._refuse_reference(reason, f"not a valid Reference message: {self.decode.last_error}")
             return
         if not self.external_reference:
             return  # someone else's stream: this controller follows its own trajectory
@@ -399,7 +398,7 @@ class ControllerService(Service):
             "tracker_stale_events": self.tracker_stale_events,
             "invalid_poses": self.invalid_poses,
             "rejected_inputs": self.rejected_inputs,
-            "rejected_messages": self.decode.rejected + self.reference_bad_messages,
+            "rejected_messages": self.decode.rejected,
             "published": {p.key: p.count for p in (self._command_pub, self._state_pub)},
             "reference": self._reference_status(),
         }
