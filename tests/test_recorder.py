@@ -351,3 +351,45 @@ def test_a_message_packed_another_way_is_kept_as_it_travelled(tmp_path):
     with path.open("rb") as fh:
         encodings = [c.message_encoding for _, c, _ in make_reader(fh).iter_messages(log_time_order=False)]
     assert encodings == ["json", "application/octet-stream"]
+
+
+def test_conforms_agrees_with_the_json_schema_validator():
+    """The recorder's own check (no message built) against jsonschema on every message type and mutations of it:
+    they accept and refuse the same maps."""
+    import jsonschema
+
+    from services.recorder.schemas import conforms, schema_bytes
+
+    samples = [
+        m.Pose.from_vector(3, 7, [0.01, 0.0, -0.4, 0.1, 0.0, 0.0]),
+        m.ServoCommand(1, 2, goal_rad=np.full(6, 3.0)), m.ServoApplied(1, 2, goal_rad=np.full(6, 3.0)),
+        m.ServoState(1, 2, present_rad=np.full(6, 3.0), torque_on=True, fault=""),
+        m.Correction(1, 2, delta_pose=np.zeros(6), variance=np.ones(6), healthy=True),
+        m.ControllerState(1, 2, reference=np.zeros(6), error=np.zeros(6), predicted_pose=np.zeros(6), mode="fresh"),
+        m.Reference(1, 2, pose=np.zeros(6), rate=np.zeros(6)),
+        m.PredictorStats(1, 2, dictionary_size=3, training_lag_ticks=7, mean_variance=0.1, updates=4, rejected=0),
+        m.ArmShape(1, 2, points_m=np.zeros((4, 3))), m.RunControl(0, 2, command="start", run_id="r"),
+    ]
+    assert {type(s).TYPE for s in samples} == set(m.MESSAGE_TYPES)
+    checked = 0
+    for sample in samples:
+        cls = type(sample)
+        validator = jsonschema.Draft202012Validator(json.loads(schema_bytes(cls.TYPE)))
+        wire = msgpack.unpackb(m.encode(sample))
+        mutants = [wire, {**wire, "extra": 0}, {**wire, "tick": -1}, {**wire, "tick": True}, {**wire, "tick": 1.5},
+                   {**wire, "stamp_ns": "now"}, {**wire, "type": "Nope"}, {**wire, "schema_version": 2}]
+        for field, value in wire.items():
+            mutants.append({k: v for k, v in wire.items() if k != field})
+            if isinstance(value, list):
+                mutants += [{**wire, field: value[:-1]}, {**wire, field: [*value, value[-1]]},
+                            {**wire, field: [True] * len(value)}, {**wire, field: []}]
+                if isinstance(value[0], list):
+                    mutants.append({**wire, field: [v[:-1] for v in value]})
+            elif isinstance(value, bool):
+                mutants.append({**wire, field: 1})
+            elif isinstance(value, str) and field not in ("type",):
+                mutants.append({**wire, field: 5})
+        for mutant in mutants:
+            assert conforms(mutant, cls) == validator.is_valid(mutant), (cls.TYPE, mutant)
+            checked += 1
+    assert checked > 200

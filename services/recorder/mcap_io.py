@@ -1,11 +1,12 @@
 """Record bus traffic to MCAP and read it back.
 
-Channels and encodings. A payload that is a softsmith message (:func:`common.messages.decode_any` accepts
-it) is written as JSON on a channel with ``message_encoding="json"`` and the JSON Schema of its type
-(``softsmith.Pose``, ... from :mod:`services.recorder.schemas`, schema encoding ``jsonschema``), which is what
-Foxglove and other MCAP tools decode. Anything else that travelled on the bus (junk a fault test sent, a
-message whose msgpack is not the canonical packing, which its JSON could not give back byte for byte) is
-written as received on a schema-less channel of that key, ``message_encoding="application/octet-stream"``.
+Channels and encodings. A payload that is a softsmith message as the JSON Schema of its type describes it
+(:func:`services.recorder.schemas.conforms`: keys, types, shapes; not the decoder's value ranges) and packed
+canonically is written as JSON on a channel with ``message_encoding="json"`` and that schema (``softsmith.Pose``,
+..., schema encoding ``jsonschema``), which is what Foxglove and other MCAP tools decode. Anything else that
+travelled on the bus (junk a fault test sent, a message whose msgpack is not the canonical packing, which its
+JSON could not give back byte for byte) is written as received on a schema-less channel of that key,
+``message_encoding="application/octet-stream"``.
 So a key has one channel per encoding it was seen with. Chunks are compressed with zstd (or lz4), with
 CRCs on chunks and on the whole data section.
 
@@ -30,7 +31,7 @@ import logging
 import struct
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import msgpack
 import zstandard
@@ -41,8 +42,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from common.errors import RecordingError
-from common.messages import Message, MessageRejected, decode_any
-from services.recorder.schemas import schema_bytes, schema_name
+from common.messages import MESSAGE_TYPES
+from services.recorder.schemas import SCHEMA_PREFIX, conforms, schema_bytes
 
 log = logging.getLogger("softsmith.recorder")
 
@@ -63,24 +64,31 @@ _READ_ERRORS = (McapError, struct.error, ValueError, KeyError, IndexError, Runti
                 MemoryError)
 
 
-#: ``message`` default of :meth:`McapRecorder.write`: decode the payload there
-DECODE = object()
+#: ``form`` default of :meth:`McapRecorder.write`: work it out there
+CLASSIFY = object()
 
 
-def json_of(payload: bytes, message: Message | None) -> bytes | None:
-    """The JSON text of a payload whose decoded message is ``message``, if the JSON gives the payload back byte
-    for byte when repacked; else None (not a message, or a msgpack packing that is not the canonical one).
+def json_form(payload: bytes) -> tuple[dict[str, Any], bytes] | None:
+    """(msgpack map, JSON text) of a payload that is a softsmith message as its schema describes it and packed
+    canonically, else None.
 
-    Why checking the repacked map suffices: JSON writes every value of a decoded message exactly (strings,
-    integers, and floats as their shortest round-trip repr; NaN/Inf cannot be in one), so the JSON loads back
-    to the same map, and msgpack's packing of that map is this payload iff the payload was packed canonically
-    (``common.messages.encode`` always is). Cheaper than loading the JSON back, on a path taken per message."""
-    if message is None:
+    Why the JSON then gives the payload back byte for byte: JSON writes every value of such a map exactly
+    (strings, integers, and floats as their shortest round-trip repr; a NaN or Inf has no JSON form and makes
+    it None), so the JSON loads back to the same map, and msgpack's packing of that map is this payload iff the
+    payload was packed canonically (``common.messages.encode`` always is). Checking the repacked map is cheaper
+    than loading the JSON back, on a path taken per message."""
+    try:
+        wire = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except (ValueError, TypeError, msgpack.UnpackException):
         return None
-    wire = msgpack.unpackb(payload, raw=False)
-    if msgpack.packb(wire, use_bin_type=True) != bytes(payload):
+    tag = wire.get("type") if type(wire) is dict else None
+    cls = MESSAGE_TYPES.get(tag) if type(tag) is str else None
+    if cls is None or not conforms(wire, cls) or msgpack.packb(wire, use_bin_type=True) != bytes(payload):
         return None
-    return json.dumps(wire, separators=(",", ":"), allow_nan=False).encode()
+    try:
+        return wire, json.dumps(wire, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        return None
 
 
 class McapRecorder:
@@ -121,17 +129,17 @@ class McapRecorder:
         """Key expressions recorded so far, in order of first appearance."""
         return list(dict.fromkeys(key for key, _ in self._channels))
 
-    def _channel(self, key: str, message: Message | None) -> int:
-        name = schema_name(type(message)) if message is not None else ""
+    def _channel(self, key: str, type_tag: str | None) -> int:
+        name = SCHEMA_PREFIX + type_tag if type_tag is not None else ""
         channel_id = self._channels.get((key, name))
         if channel_id is None:
-            if message is None:
+            if type_tag is None:
                 channel_id = self._writer.register_channel(topic=key, message_encoding=RAW_ENCODING, schema_id=0)
             else:
                 schema_id = self._schemas.get(name)
                 if schema_id is None:
                     schema_id = self._schemas[name] = self._writer.register_schema(
-                        name=name, encoding=SCHEMA_ENCODING, data=schema_bytes(message.TYPE))
+                        name=name, encoding=SCHEMA_ENCODING, data=schema_bytes(type_tag))
                 channel_id = self._writer.register_channel(topic=key, message_encoding=JSON_ENCODING,
                                                            schema_id=schema_id)
             self._channels[(key, name)] = channel_id
@@ -140,10 +148,11 @@ class McapRecorder:
 
     def write(
         self, key: str, payload: bytes, log_time_ns: int, *, publish_time_ns: int | None = None,
-        message: Message | None | object = DECODE,
+        form: tuple[dict[str, Any], bytes] | None | object = CLASSIFY,
     ) -> None:
-        """Append one message on ``key`` (its channel is created on first use). ``message``: the payload
-        decoded already (None: it is not a message), to spare a second decode; by default it is decoded here."""
+        """Append one message on ``key`` (its channel is created on first use). ``form``: the payload's
+        :func:`json_form` if the caller has it already (None: it has none, write it raw); by default it is
+        worked out here."""
         if self._file is None:
             raise RecordingError(f"{self.path}: write after close")
         if not isinstance(key, str) or not key:
@@ -154,20 +163,17 @@ class McapRecorder:
         for name, t in (("log_time_ns", log_time_ns), ("publish_time_ns", publish)):
             if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= _UINT64_MAX:
                 raise RecordingError(f"{name} must be an integer in [0, 2^64), got {t!r}")
-        if message is DECODE:
-            try:
-                message = decode_any(payload)
-            except MessageRejected:
-                message = None
-        if message is not None and not isinstance(message, Message):
-            raise RecordingError(f"message on {key} must be a softsmith message or None, got {type(message).__name__}")
-        data = json_of(payload, message)
-        if data is None:
-            message = None
-            data = bytes(payload)
+        if form is CLASSIFY:
+            form = json_form(payload)
+        if form is None:
+            type_tag, data = None, bytes(payload)
             self.raw_written[key] = self.raw_written.get(key, 0) + 1
+        elif isinstance(form, tuple) and len(form) == 2 and isinstance(form[1], bytes):
+            type_tag, data = form[0]["type"], form[1]
+        else:
+            raise RecordingError(f"form on {key} must be json_form(payload) or None, got {type(form).__name__}")
         try:
-            channel_id = self._channel(key, message)
+            channel_id = self._channel(key, type_tag)
             seq = self._sequence[channel_id]
             self._sequence[channel_id] = (seq + 1) % 2**32  # MCAP sequence is uint32
             self._writer.add_message(

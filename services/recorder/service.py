@@ -49,10 +49,10 @@ from typing import Any
 
 from common.bus import Bus
 from common.errors import ConfigError, RecordingError
-from common.messages import Message, MessageRejected, RunControl, decode_any
+from common.messages import MessageRejected, decode_any
 from common.service import Service, add_service_arguments, bus_config_from_args, serve_args, stop_signals
 from common.topics import Topics
-from services.recorder.mcap_io import McapRecorder, read_mcap
+from services.recorder.mcap_io import McapRecorder, json_form, read_mcap
 
 log = logging.getLogger("softsmith.recorder")
 
@@ -76,19 +76,30 @@ class LogClock:
         self._start_ns: int | None = None  # tick mode: the wall time of tick 0 of this run
         self._last_ns = 0
 
-    def log_time_ns(self, message: Message | None, receive_ns: int) -> int:
-        if message is None:
+    def log_time_ns(self, wire: dict[str, Any] | None, receive_ns: int) -> int:
+        """The log time of a message (its msgpack map ``wire``; None: not a message) received at ``receive_ns``."""
+        if wire is None:
             t = self._last_ns if self.mode == "tick" and self._start_ns is not None else receive_ns
         elif self.mode == "stamp":
-            t = message.stamp_ns
+            t = wire["stamp_ns"]
         elif self.mode == "receive":
             t = receive_ns
         else:
-            if self._start_ns is None or (isinstance(message, RunControl) and message.command == "start"):
-                self._start_ns = max(0, receive_ns - message.tick * self.dt_ns)
-            t = self._start_ns + message.tick * self.dt_ns
+            tick = wire["tick"]
+            if self._start_ns is None or (wire["type"] == "RunControl" and wire.get("command") == "start"):
+                self._start_ns = max(0, receive_ns - tick * self.dt_ns)
+            t = self._start_ns + tick * self.dt_ns
         self._last_ns = t
         return t
+
+
+def _why_not(payload: bytes) -> str:
+    """What the decoder says of a payload the recorder keeps raw (for its one log line per key)."""
+    try:
+        decode_any(payload)
+    except MessageRejected as exc:
+        return f"{exc.reason}: {exc}"
+    return "a valid message, packed another way than softsmith's encoder packs it"
 
 
 class RecorderService(Service):
@@ -108,17 +119,16 @@ class RecorderService(Service):
         items = self._queue.drain()
         receive_ns = time.time_ns()
         for key, payload in items:
-            try:
-                message: Message | None = decode_any(payload)
-            except MessageRejected as exc:
-                message = None
-                if key not in self._warned_raw:  # one line per key; the status counts them all
-                    self._warned_raw.add(key)
-                    log.warning("recorder: a payload on %s is not a softsmith message (%s: %s): recorded raw, "
-                                "without a schema; further ones on this key are only counted", key, exc.reason, exc)
-            stamp_ns = message.stamp_ns if message is not None else receive_ns
-            self._writer.write(key, payload, self.clock.log_time_ns(message, receive_ns), publish_time_ns=stamp_ns,
-                               message=message)
+            form = json_form(payload)
+            wire = form[0] if form is not None else None
+            if wire is None and key not in self._warned_raw:  # one line per key; the status counts them all
+                self._warned_raw.add(key)
+                log.warning("recorder: a payload on %s is not a softsmith message as its schema describes it, or "
+                            "not canonically packed (%s): recorded raw, without a schema; further ones on this key "
+                            "are only counted", key, _why_not(payload))
+            stamp_ns = wire["stamp_ns"] if wire is not None else receive_ns
+            self._writer.write(key, payload, self.clock.log_time_ns(wire, receive_ns), publish_time_ns=stamp_ns,
+                               form=form)
             self.per_key[key] += 1
         return bool(items)
 
