@@ -1,9 +1,10 @@
 """``softsmith recorder`` writes every message under ``softsmith/<robot>/**`` to MCAP; ``softsmith replay``
 publishes a recording again.
 
-The recorder drains a FIFO subscription from its own loop every :data:`DRAIN_PERIOD_S`, decodes each sample
-(a softsmith message goes to a JSON channel with its schema, anything else is kept raw and counted:
-:mod:`services.recorder.mcap_io`) and writes it with a log time taken from the message itself
+The recorder drains a FIFO subscription from its own loop every :data:`DRAIN_PERIOD_S`, unpacks each sample
+(a softsmith message as its schema describes it goes to a JSON channel with that schema, anything else is kept
+raw and counted: :mod:`services.recorder.mcap_io`; no message object is built: that cost several times as much
+per sample) and writes it with a log time taken from the message itself
 (:class:`LogClock`), so a recording plays back at the speed of the run it holds:
 
 - ``stamp`` (the default in real time): ``log_time`` = the message's ``stamp_ns``, its producer's wall clock
