@@ -214,13 +214,13 @@ def garbage() -> tuple[list[tuple[str, bytes]], dict[str, int]]:
 # the service loop on a MemoryBus
 
 
-def start_viz(bus: MemoryBus, params: VizParams) -> tuple[threading.Thread, threading.Event, list]:
+def start_viz(bus: MemoryBus, params: VizParams, announce=None) -> tuple[threading.Thread, threading.Event, list]:
     stop = threading.Event()
     result: list = []
 
     def target() -> None:
         try:
-            result.append(run_viz(bus, params, stop))
+            result.append(run_viz(bus, params, stop, announce=announce))
         except BaseException as exc:  # surfaced by the test, not lost in the thread
             result.append(exc)
 
@@ -627,10 +627,14 @@ def _listen_addresses(port: int) -> set[str]:
 def test_serve_binds_loopback_only(tmp_path):
     bus = MemoryBus()
     pub = bus.session()
-    thread, stop, result = start_viz(bus, VizParams(serve_grpc=True))
+    announced: list[str] = []
+    fixed_web = loopback_port()
+    thread, stop, result = start_viz(bus, VizParams(serve_grpc=True, web_port=fixed_web), announce=announced.append)
     try:
         assert pub.wait_alive([TOPICS.alive("viz")], 30.0), "viz never became alive"
         urls = query_config(pub)["urls"]
+        assert announced == [urls["web"]]  # what the CLI prints on the console
+        assert urls["web"].startswith(f"http://127.0.0.1:{fixed_web}/?url=")
         grpc_port = int(urls["grpc"].split(":")[-1].split("/")[0])
         web_port = int(urls["web"].split(":")[2].split("/")[0])
         assert urls["grpc"] == f"rerun+http://127.0.0.1:{grpc_port}/proxy"
@@ -692,6 +696,17 @@ def test_streams_to_a_running_rerun_viewer(tmp_path):
     assert read_stamps(received, "world/tip/path") == {k: pose_stamp_ns(k) for k in range(N)}
     # the same as the .rrd written beside it, entity by entity
     assert got.keys() == read_rrd(rrd).keys()
+
+
+def test_advertised_host_of_a_bind_address():
+    import socket as socket_module
+
+    from services.viz.service import advertised_host
+
+    assert advertised_host("127.0.0.1") == "127.0.0.1"
+    assert advertised_host("10.0.0.5") == "10.0.0.5"
+    assert advertised_host("::1") == "[::1]"
+    assert advertised_host("0.0.0.0") == socket_module.getfqdn()  # no client can connect to 0.0.0.0
 
 
 def test_a_viewer_that_is_not_there_fails_at_once():
