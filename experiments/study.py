@@ -1,10 +1,12 @@
 """The study (paper, Section V): the grid methods x gains x seeds of closed-loop runs, parallel and resumable.
 
-Every run is independent: worker processes (``ProcessPoolExecutor``, *spawn* start method - never fork,
-so no parent state such as an open session or a BLAS thread pool leaks into a child) each build the
-config and load the SINDYc model once, in their initializer, then run the jobs they are given. A job is
-small and picklable (method, gain, seed, folder, the run function); the worker writes the run's files
-itself, so no trace crosses the process boundary.
+Every run is independent and goes to the engine (:mod:`experiments.engine`: a local Dask cluster of worker
+processes by default, ``--cluster tcp://HOST:8786`` for a lab's scheduler). The driver builds the run
+context once - the config (defaults <- files <- overrides <- duration) and the SINDYc model - and each task
+carries it with its method, gain and seed (a few tens of kB); the worker runs the closed loop and sends the
+trace and metrics back, and the driver writes the run's files. Nothing on a worker reads the driver's files,
+so a run gives the same numbers on any cluster, and a worker that dies mid-run leaves nothing behind: Dask
+runs its tasks elsewhere, and each run is written and counted once, when its future resolves.
 
 A study folder::
 
@@ -16,7 +18,8 @@ A study folder::
     REPORT.md  tables.json  cells.csv  figure3.png  figure4.png   (``softsmith study``)
 
 Both per-run files are written to a temporary name and renamed, so a killed study never leaves a half
-file under a final name, and a rerun skips exactly the runs whose json exists.
+file under a final name, and a rerun skips exactly the runs whose json exists. The engine is reached
+before anything is written: an unreachable ``--cluster`` leaves no folder behind.
 """
 
 from __future__ import annotations
@@ -26,19 +29,17 @@ import contextlib
 import hashlib
 import json
 import logging
-import multiprocessing
 import os
 import sys
 import time
 import traceback
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from common.errors import ConfigError, RecordingError
+from experiments.engine import Engine, TaskLost, add_engine_arguments, open_engine, warm_closed_loop
 
 log = logging.getLogger(__name__)
 
@@ -51,13 +52,6 @@ TABLE_COLUMNS = ("method", "gain", "seed", "phase", *METRIC_COLUMNS, "wall_s")
 QUICK_SEEDS = 2
 QUICK_DURATION_S = 24.0
 QUICK_OVERRIDES = ("trajectory.spiral_s=8.0", "protocol.transient_end_s=9.0")
-# per-worker BLAS threads: the grid is parallel across processes already
-_SINGLE_THREAD_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "NUMBA_NUM_THREADS": "1",
-}
 
 
 @dataclass(frozen=True)
@@ -141,12 +135,12 @@ def _sha256(path: str | Path) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# the default run: the in-process closed loop (imported in the worker only)
+# the default run: the in-process closed loop
 
 
 @dataclass(frozen=True)
 class RunContext:
-    """What a worker builds once: the experiment config and the SINDYc model the controller uses."""
+    """What every run of a study shares: the experiment config and the SINDYc model the controller uses."""
 
     config: Any
     model: Any
@@ -162,7 +156,7 @@ def load_context(spec: StudySpec) -> RunContext:
 
 
 def run_closed_loop(context: RunContext, *, method: str, gain: str, seed: int):
-    """The default ``run_fn``: ``experiments.closed_loop.run_experiment`` with the worker's cached model."""
+    """The default ``run_fn``: ``experiments.closed_loop.run_experiment`` with the context's model."""
     from experiments.closed_loop import run_experiment
 
     return run_experiment(context.config, method=method, gain=gain, seed=seed, model=context.model)
@@ -171,55 +165,24 @@ def run_closed_loop(context: RunContext, *, method: str, gain: str, seed: int):
 # ---------------------------------------------------------------------------------------------------------
 # the worker side
 
-_WORKER: dict[str, Any] = {}
 
-
-def _init_worker(setup_fn: Callable[[StudySpec], Any], spec: StudySpec) -> None:
-    """Pool initializer: build the run context once per process; a failure is kept and reported per job."""
-    _WORKER.clear()
+def run_task(run_fn: Callable[..., Any], context: Any, method: str, gain: str, seed: int) -> dict[str, Any]:
+    """One grid point on a worker: its record and trace, or a failure record (any exception of the run)."""
+    name = run_name(method, gain, seed)
     try:
-        _WORKER["context"] = setup_fn(spec)
-    except Exception:  # reported as each job's failure: one clear error per run instead of a dead pool
-        _WORKER["setup_error"] = "worker setup failed:\n" + traceback.format_exc()
-
-
-@dataclass(frozen=True)
-class _Job:
-    method: str
-    gain: str
-    seed: int
-    runs_dir: str
-    run_fn: Callable[..., Any]
-
-    @property
-    def name(self) -> str:
-        return run_name(self.method, self.gain, self.seed)
-
-
-def _run_job(job: _Job) -> dict[str, Any]:
-    """Run one grid point and write its trace and metrics; any exception becomes a failure record."""
-    try:
-        if "setup_error" in _WORKER:
-            raise RuntimeError(_WORKER["setup_error"])
-        result = job.run_fn(_WORKER["context"], method=job.method, gain=job.gain, seed=job.seed)
+        result = run_fn(context, method=method, gain=gain, seed=seed)
         record = {
-            "name": job.name,
-            "method": job.method,
-            "gain": job.gain,
-            "seed": job.seed,
+            "name": name,
+            "method": method,
+            "gain": gain,
+            "seed": seed,
             **result.metrics.as_dict(),
             "wall_s": float(result.wall_s),
             "meta": result.trace.meta,
         }
-        write_run(Path(job.runs_dir), job.name, result.trace, record)
-        return {"name": job.name, "ok": True, "wall_s": float(result.wall_s)}
+        return {"name": name, "ok": True, "record": record, "trace": result.trace}
     except Exception as exc:  # the study records the run as failed and goes on (the report counts them)
-        return {
-            "name": job.name,
-            "ok": False,
-            "error": f"{type(exc).__name__}: {exc}",
-            "traceback": traceback.format_exc(),
-        }
+        return {"name": name, "ok": False, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -241,27 +204,8 @@ def write_run(runs_dir: Path, name: str, trace, record: dict[str, Any]) -> None:
 # the parent side
 
 
-def default_workers() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
-@contextlib.contextmanager
-def _single_threaded_children() -> Iterator[None]:
-    """Spawned children read the environment at start: give them one BLAS thread each, restore after."""
-    saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
-    os.environ.update({k: v for k, v in _SINGLE_THREAD_ENV.items() if saved[k] is None})
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-
-
 def _check_settings(out_dir: Path, spec: StudySpec) -> None:
+    """Refuse a folder that holds a study of other settings (before anything is written)."""
     path = out_dir / "study.json"
     settings = spec.settings()
     if path.exists():
@@ -274,7 +218,12 @@ def _check_settings(out_dir: Path, spec: StudySpec) -> None:
                 f"{out_dir} holds a study run with other settings ({old.get('settings')}), "
                 f"this one has {settings}: use another --out, or delete the folder"
             )
-    _atomic_write_text(path, json.dumps({"settings": settings, "spec_last_run": _spec_dict(spec)}, indent=1))
+
+
+def _write_settings(out_dir: Path, spec: StudySpec) -> None:
+    _atomic_write_text(
+        out_dir / "study.json", json.dumps({"settings": spec.settings(), "spec_last_run": _spec_dict(spec)}, indent=1)
+    )
 
 
 def _spec_dict(spec: StudySpec) -> dict[str, Any]:
@@ -299,6 +248,22 @@ def read_failed(out_dir: str | Path) -> dict[str, dict[str, Any]]:
         raise RecordingError(f"{path}: unreadable ({exc})") from exc
 
 
+def _keep_result(out_dir: Path, failed: dict[str, Any], job: tuple[str, str, int], out: Any) -> bool:
+    """Write a finished run's files, or record its failure in ``failed`` (and failed.json); True if it ran."""
+    method, gain, seed = job
+    name = run_name(method, gain, seed)
+    if isinstance(out, TaskLost):  # its workers died (allowed-failures times), or it was cancelled
+        out = {"name": name, "ok": False, "error": f"worker lost: {out.error}", "traceback": ""}
+    if out["ok"]:
+        write_run(out_dir / "runs", name, out["trace"], out["record"])
+        failed.pop(name, None)
+        return True
+    failed[name] = {"method": method, "gain": gain, "seed": seed, "error": out["error"], "traceback": out["traceback"]}
+    _atomic_write_text(out_dir / "failed.json", json.dumps(failed, indent=1))
+    log.warning("run %s failed: %s", name, out["error"].splitlines()[0])
+    return False
+
+
 def run_study(
     spec: StudySpec,
     out_dir: str | Path,
@@ -307,90 +272,57 @@ def run_study(
     progress: bool = True,
     run_fn: Callable[..., Any] | None = None,
     setup_fn: Callable[[StudySpec], Any] | None = None,
+    cluster: str | None = None,
+    engine: Engine | None = None,
 ):
     """Run (or resume) the grid into ``out_dir`` and return the tidy table (also written as results.csv).
 
     ``run_fn(context, *, method, gain, seed)`` returns an object with ``.trace`` (a Trace), ``.metrics``
     (``.as_dict()`` -> tracking/modelling/no_pred per phase) and ``.wall_s``; ``context`` is what
-    ``setup_fn(spec)`` built once in the worker. Defaults: the in-process closed loop and
-    :func:`load_context`. Both must be importable module-level functions (they are pickled by name for
-    the spawned workers). ``workers`` defaults to every core this process may use.
+    ``setup_fn(spec)`` built once, here, before any run. Defaults: the in-process closed loop and
+    :func:`load_context`. Both must be importable module-level functions (pickled by name for the workers).
+    The runs go to ``engine`` if given, else to one opened here (:func:`experiments.engine.open_engine` with
+    ``cluster`` and ``workers``: by default a local cluster of a process per core).
     """
     import tqdm
 
+    real_loop = run_fn is None
     run_fn = run_fn or run_closed_loop
     setup_fn = setup_fn or load_context
     out_dir = Path(out_dir)
     runs_dir = out_dir / "runs"
-    runs_dir.mkdir(parents=True, exist_ok=True)
+    context = setup_fn(spec)  # a broken setup (config, model file) fails here, before the folder is touched
     _check_settings(out_dir, spec)
-    for stale in runs_dir.glob(".*.tmp*"):  # left by a killed worker; never a final name
-        stale.unlink()
-    failed = read_failed(out_dir)
-    todo = []
-    for method, gain, seed in spec.grid():
-        name = run_name(method, gain, seed)
-        if (runs_dir / f"{name}.json").exists():
-            failed.pop(name, None)
-        else:
-            todo.append(_Job(method, gain, seed, str(runs_dir), run_fn))
-    n_workers = default_workers() if workers is None else int(workers)
-    if n_workers < 1:
-        raise ConfigError(f"workers must be >= 1, got {workers}")
-    log.info(
-        "study %s: %d runs, %d done, %d to run on %d workers",
-        out_dir,
-        spec.n_runs(),
-        spec.n_runs() - len(todo),
-        len(todo),
-        min(n_workers, max(len(todo), 1)),
-    )
-    if todo:
-        ctx = multiprocessing.get_context("spawn")
-        bar = tqdm.tqdm(total=len(todo), desc="study", unit="run", file=sys.stderr, disable=not progress)
-        with (
-            _single_threaded_children(),
-            ProcessPoolExecutor(
-                max_workers=min(n_workers, len(todo)),
-                mp_context=ctx,
-                initializer=_init_worker,
-                initargs=(setup_fn, spec),
-            ) as pool,
-        ):
+    with contextlib.ExitStack() as stack:
+        todo_names = [run_name(*g) for g in spec.grid() if not (runs_dir / f"{run_name(*g)}.json").exists()]
+        if todo_names and engine is None:  # reached (or refused) before anything is written
+            engine = stack.enter_context(open_engine(cluster, workers))
+        runs_dir.mkdir(parents=True, exist_ok=True)
+        _write_settings(out_dir, spec)
+        for stale in runs_dir.glob(".*.tmp*"):  # left by a killed study; never a final name
+            stale.unlink()
+        failed = read_failed(out_dir)
+        todo = []
+        for method, gain, seed in spec.grid():
+            name = run_name(method, gain, seed)
+            if (runs_dir / f"{name}.json").exists():
+                failed.pop(name, None)
+            else:
+                todo.append((method, gain, seed))
+        log.info("study %s: %d runs, %d done, %d to run", out_dir, spec.n_runs(), spec.n_runs() - len(todo), len(todo))
+        if todo:
+            assert engine is not None
+            if real_loop:
+                engine.warm(warm_closed_loop)
+            futures = [engine.submit(run_task, run_fn, context, m, g, s, name=run_name(m, g, s)) for m, g, s in todo]
+            bar = stack.enter_context(
+                tqdm.tqdm(total=len(todo), desc="study", unit="run", file=sys.stderr, disable=not progress)
+            )
             n_failed = 0
-            try:
-                by_future = {pool.submit(_run_job, job): job for job in todo}
-                for fut in as_completed(by_future):
-                    job = by_future[fut]
-                    try:
-                        out = fut.result()
-                    except BrokenProcessPool as exc:  # a worker died (signal, os._exit): the pool is gone
-                        out = {
-                            "name": job.name,
-                            "ok": False,
-                            "error": f"worker process died: {exc}",
-                            "traceback": "",
-                        }
-                    if out["ok"]:
-                        failed.pop(job.name, None)
-                    else:
-                        failed[job.name] = {
-                            "method": job.method,
-                            "gain": job.gain,
-                            "seed": job.seed,
-                            "error": out["error"],
-                            "traceback": out["traceback"],
-                        }
-                        _atomic_write_text(out_dir / "failed.json", json.dumps(failed, indent=1))
-                        log.warning("run %s failed: %s", job.name, out["error"].splitlines()[0])
-                    bar.update(1)
-                    n_failed += not out["ok"]
-                    bar.set_postfix(failed=n_failed)
-            except KeyboardInterrupt:
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
-            finally:
-                bar.close()
+            for i, out in stack.enter_context(contextlib.closing(engine.as_completed(futures))):
+                n_failed += not _keep_result(out_dir, failed, todo[i], out)
+                bar.update(1)
+                bar.set_postfix(failed=n_failed)
     if failed:
         _atomic_write_text(out_dir / "failed.json", json.dumps(failed, indent=1))
     elif (out_dir / "failed.json").exists():
@@ -468,9 +400,7 @@ def add_study_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="G",
         help=f"gains to run (default all: {' '.join(GAINS)})",
     )
-    parser.add_argument(
-        "--workers", type=int, default=None, metavar="K", help="worker processes (default: every core)"
-    )
+    add_engine_arguments(parser)
     parser.add_argument(
         "--duration",
         type=float,
@@ -575,7 +505,13 @@ def study(
         flush=True,
     )
     table = run_study(
-        spec, out, workers=args.workers, progress=not args.no_progress, run_fn=run_fn, setup_fn=setup_fn
+        spec,
+        out,
+        workers=args.workers,
+        progress=not args.no_progress,
+        run_fn=run_fn,
+        setup_fn=setup_fn,
+        cluster=args.cluster,
     )
     failed = table.attrs.get("failed", {})
     paper = load_paper_tables()
@@ -618,6 +554,7 @@ __all__ = [
     "run_name",
     "load_context",
     "run_closed_loop",
+    "run_task",
     "write_run",
     "read_failed",
     "run_study",

@@ -2,8 +2,9 @@
 
 The fake run builds a small synthetic Trace (a circle plus a method- and gain-dependent tracking error,
 a learner's correction = target + noise) and computes the real metrics on it, so every value in the
-table can be checked against running the same fake in this process. matplotlib is imported inside the
-figure tests only: the spawned workers import this module to unpickle the fake, and should start fast.
+table can be checked against running the same fake in this process. The runs go to a real local Dask
+cluster (one for the module; the CLI test opens its own). matplotlib is imported inside the figure tests
+only: the spawned workers import this module to unpickle the fake, and should start fast.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import pytest
 from common.errors import ConfigError
 from core.run.metrics import RunMetrics, run_metrics
 from core.run.trace import Trace
+from experiments.engine import open_engine
 from experiments.study import (
     QUICK_OVERRIDES,
     StudySpec,
@@ -63,16 +65,14 @@ def _option(spec: StudySpec, key: str, default: str | None = None) -> str | None
 
 
 def fake_setup(spec: StudySpec) -> dict:
-    """Runs once per worker: what the real setup would load (config, model) is a small dict here."""
+    """Runs once per study, in the driver: what the real setup would load (config, model) is a small dict."""
     duration_s = spec.duration_s
     return {
         "duration_s": duration_s,
         "transient_end_s": float(_option(spec, "protocol.transient_end_s", str(0.37 * duration_s))),
         "log_dir": _option(spec, "fake.log_dir"),
         "fail": _option(spec, "fake.fail"),
-        "parent_mark_seen": list(PARENT_MARK),
         "setup_pid": os.getpid(),
-        "omp_threads": os.environ.get("OMP_NUM_THREADS"),
     }
 
 
@@ -123,11 +123,18 @@ def fake_run(context: dict, *, method: str, gain: str, seed: int) -> FakeResult:
     tr.meta["worker"] = {
         "pid": os.getpid(),
         "setup_pid": context["setup_pid"],
-        "parent_mark_seen": context["parent_mark_seen"],
-        "omp_threads": context["omp_threads"],
+        "parent_mark_seen": list(PARENT_MARK),
+        "omp_threads": os.environ.get("OMP_NUM_THREADS"),
     }
     metrics = run_metrics(tr, context["transient_end_s"], learned=method != "baseline")
     return FakeResult(tr, metrics, 0.125)
+
+
+@pytest.fixture(scope="module")
+def engine():
+    """One local cluster of two worker processes for the module's studies."""
+    with open_engine(workers=2, quiet=True) as e:
+        yield e
 
 
 def _executions(log_dir: Path) -> list[str]:
@@ -148,12 +155,12 @@ def _spec(log_dir: Path, **kw) -> StudySpec:
     return StudySpec(**base)
 
 
-def test_grid_table_matches_each_run_and_resume_runs_nothing_new(tmp_path):
+def test_grid_table_matches_each_run_and_resume_runs_nothing_new(tmp_path, engine):
     log_dir = tmp_path / "calls"
     log_dir.mkdir()
     spec = _spec(log_dir)
     out = tmp_path / "study"
-    table = run_study(spec, out, workers=2, progress=False, run_fn=fake_run, setup_fn=fake_setup)
+    table = run_study(spec, out, engine=engine, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     names = [run_name(m, g, s) for m, g, s in spec.grid()]
     assert _executions(log_dir) == sorted(names)
     # tidy table: one row per run x phase, in grid order
@@ -190,7 +197,7 @@ def test_grid_table_matches_each_run_and_resume_runs_nothing_new(tmp_path):
     pd.testing.assert_frame_equal(pd.read_csv(out / "results.csv"), table, check_dtype=False)
     # resume: nothing runs again, the table is the same
     mtime = (out / "runs" / "ldn3-high-seed1.json").stat().st_mtime_ns
-    again = run_study(spec, out, workers=2, progress=False, run_fn=fake_run, setup_fn=fake_setup)
+    again = run_study(spec, out, engine=engine, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     assert _executions(log_dir) == sorted(names)
     pd.testing.assert_frame_equal(again, table)
     assert (out / "runs" / "ldn3-high-seed1.json").stat().st_mtime_ns == mtime
@@ -198,23 +205,23 @@ def test_grid_table_matches_each_run_and_resume_runs_nothing_new(tmp_path):
     # a stale temporary file of a killed worker is cleared
     (out / "runs" / "baseline-medium-seed0.json").unlink()
     (out / "runs" / ".baseline-medium-seed0.999.tmp.npz").write_bytes(b"partial")
-    run_study(spec, out, workers=1, progress=False, run_fn=fake_run, setup_fn=fake_setup)
+    run_study(spec, out, engine=engine, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     assert _executions(log_dir) == sorted([*names, "baseline-medium-seed0"])
     assert not list((out / "runs").glob(".*"))
     # a bigger grid in the same folder runs only the new seeds
     bigger = _spec(log_dir, seeds=3)
-    table3 = run_study(bigger, out, workers=2, progress=False, run_fn=fake_run, setup_fn=fake_setup)
+    table3 = run_study(bigger, out, engine=engine, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     new = [n for n in _executions(log_dir) if n.endswith("seed2")]
     assert sorted(new) == sorted(run_name(m, g, 2) for m in spec.methods for g in spec.gains)
     assert len(table3) == 12 * 2
 
 
-def test_a_failing_run_is_recorded_and_the_study_goes_on(tmp_path):
+def test_a_failing_run_is_recorded_and_the_study_goes_on(tmp_path, engine):
     log_dir = tmp_path / "calls"
     log_dir.mkdir()
     out = tmp_path / "study"
     spec = _spec(log_dir, extra=("fake.fail=ldn3-high-seed1",))
-    table = run_study(spec, out, workers=1, progress=False, run_fn=fake_run, setup_fn=fake_setup)
+    table = run_study(spec, out, engine=engine, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     failed = read_failed(out)
     assert list(failed) == ["ldn3-high-seed1"]
     assert failed["ldn3-high-seed1"]["error"] == "ValueError: synthetic divergence in ldn3-high-seed1"
@@ -224,34 +231,28 @@ def test_a_failing_run_is_recorded_and_the_study_goes_on(tmp_path):
     assert not (out / "runs" / "ldn3-high-seed1.json").exists()
     # a rerun retries only the failed run; still failing, it stays recorded
     before = _executions(log_dir)
-    run_study(spec, out, workers=1, progress=False, run_fn=fake_run, setup_fn=fake_setup)
+    run_study(spec, out, engine=engine, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     assert _executions(log_dir) == sorted([*before, "ldn3-high-seed1"])
     assert list(read_failed(out)) == ["ldn3-high-seed1"]
 
 
-def test_a_run_that_now_succeeds_leaves_failed_json(tmp_path):
+def test_a_run_that_now_succeeds_leaves_failed_json(tmp_path, engine):
     log_dir = tmp_path / "calls"
     log_dir.mkdir()
     out = tmp_path / "study"
     spec = _spec(log_dir, methods=("hist3",), gains=("low",))
     (out).mkdir()
     (out / "failed.json").write_text(json.dumps({"hist3-low-seed0": {"error": "old"}}))
-    table = run_study(spec, out, workers=1, progress=False, run_fn=fake_run, setup_fn=fake_setup)
+    table = run_study(spec, out, engine=engine, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     assert not (out / "failed.json").exists()
     assert table.attrs["failed"] == {}
 
 
-def test_a_broken_worker_setup_fails_every_run_with_its_message(tmp_path):
+def test_a_broken_setup_is_an_error_before_the_folder_is_touched(tmp_path):
     spec = _spec(tmp_path, methods=("baseline",), gains=("low",))
-    table = run_study(
-        spec, tmp_path / "s", workers=1, progress=False, run_fn=fake_run, setup_fn=fake_setup_broken
-    )
-    failed = read_failed(tmp_path / "s")
-    assert sorted(failed) == ["baseline-low-seed0", "baseline-low-seed1"]
-    assert all(
-        "worker setup failed" in f["error"] and "sindyc_model.json" in f["error"] for f in failed.values()
-    )
-    assert len(table) == 0
+    with pytest.raises(FileNotFoundError, match="sindyc_model.json"):
+        run_study(spec, tmp_path / "s", workers=1, progress=False, run_fn=fake_run, setup_fn=fake_setup_broken)
+    assert not (tmp_path / "s").exists()
 
 
 def _child_sees_mark(queue) -> None:
@@ -270,6 +271,7 @@ def test_workers_are_spawned_not_forked(tmp_path):
         assert q.get(timeout=30) == ["set-in-parent"]
         p.join(30)
         spec = _spec(tmp_path, methods=("baseline",), gains=("low",))
+        # the study's own local cluster, started while the mark is set: forked workers would see it
         run_study(spec, tmp_path / "s", workers=2, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     finally:
         PARENT_MARK.clear()
@@ -278,14 +280,14 @@ def test_workers_are_spawned_not_forked(tmp_path):
         worker = meta["worker"]
         assert worker["parent_mark_seen"] == []  # a fresh interpreter: spawned
         assert worker["pid"] != os.getpid()
-        assert worker["setup_pid"] == worker["pid"]  # the context was built in that worker
+        assert worker["setup_pid"] == os.getpid()  # the context was built once, in the driver, and shipped
         assert worker["omp_threads"] == (omp_before or "1")  # one BLAS thread per worker unless set
     assert os.environ.get("OMP_NUM_THREADS") == omp_before  # the parent's environment is restored
 
 
-def test_other_settings_in_the_same_folder_are_refused(tmp_path):
+def test_other_settings_in_the_same_folder_are_refused(tmp_path, engine):
     spec = _spec(tmp_path, methods=("baseline",), gains=("low",), seeds=1)
-    run_study(spec, tmp_path / "s", workers=1, progress=False, run_fn=fake_run, setup_fn=fake_setup)
+    run_study(spec, tmp_path / "s", engine=engine, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     with pytest.raises(ConfigError, match="other settings"):
         run_study(
             _spec(tmp_path, methods=("baseline",), gains=("low",), seeds=1, duration_s=5.0),
@@ -413,11 +415,11 @@ def test_revolutions_start_at_the_spiral_end_every_2pi_over_omega():
     assert 60.0 - marks[-1][0] == pytest.approx(40 - 3 * period)
 
 
-def test_figures_are_written_from_a_study_folder(tmp_path):
+def test_figures_are_written_from_a_study_folder(tmp_path, engine):
     from experiments.study_figures import figure3, figure4
 
     spec = _spec(tmp_path, methods=("baseline", "ldn3", "hist3"), gains=("high",), seeds=1, duration_s=6.0)
-    run_study(spec, tmp_path / "s", workers=1, progress=False, run_fn=fake_run, setup_fn=fake_setup)
+    run_study(spec, tmp_path / "s", engine=engine, progress=False, run_fn=fake_run, setup_fn=fake_setup)
     p3 = figure3(tmp_path / "s", gains=("high", "low"), spiral_end_s=2.0)
     p4 = figure4(tmp_path / "s", gains=("high",), spiral_end_s=2.0)
     for p in (p3, p4):
