@@ -117,8 +117,9 @@ class Engine:
         return max(1, sum(self.client.nthreads().values()))
 
     # ---- running
-    def warm(self, fn: Callable[[], Any], *, stream=sys.stderr) -> None:
+    def warm(self, fn: Callable[[], Any], *, stream=None) -> None:
         """Run ``fn`` once on every worker not warmed yet (Numba's kernels; see the module doc)."""
+        stream = stream or sys.stderr
         todo = [w for w in self.worker_addresses() if w not in self._warmed]
         if not todo:
             return
@@ -204,7 +205,7 @@ def _local_cluster(n_workers: int) -> Any:
 
 
 @contextlib.contextmanager
-def open_engine(cluster: str | None = None, workers: int | None = None, *, stream=sys.stderr,
+def open_engine(cluster: str | None = None, workers: int | None = None, *, stream=None,
                 quiet: bool = False) -> Iterator[Engine]:
     """The engine of one batch (see the module doc); closed (and a local cluster stopped) on the way out.
 
@@ -213,6 +214,7 @@ def open_engine(cluster: str | None = None, workers: int | None = None, *, strea
     Otherwise a local cluster of ``workers`` processes (default: every core)."""
     from distributed import Client
 
+    stream = stream or sys.stderr
     address = resolve_cluster(cluster)
     if workers is not None and int(workers) < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
