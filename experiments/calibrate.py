@@ -23,13 +23,15 @@ little stricter on the low side than the "within 25 %" figure ``worst_cell`` = m
 ``worst`` minimises that figure itself, the calibration target as the issue states it (every cell within
 25 % of the paper's), again with ties broken by the score.
 
-Search (all randomness from ``--seed``): trial 0 is the base config itself (clipped into the box, with a
-warning when a value lies outside it - widen the box to re-measure such a setting), then ``--trials`` points
-drawn uniformly in the parameter box (log-uniform for log parameters, uniform over the choices of a
-categorical one), then ``--refine`` rounds of local refinement around the best trial so far - each round
-perturbs the best point's unit-box coordinates by a Gaussian of width ``step`` (choices: switched with
-probability ``step``) and halves ``step`` after ``patience`` rounds without improvement. Runs go to a
-process pool of at most 2 workers (the machine is shared; run the search under ``nice -n 19``).
+Search: Optuna (:mod:`experiments.search`), in a study kept in ``OUT/optuna.db`` (or ``--storage URL``),
+so a search resumes after an interrupt and several drivers can work on one study. Trial 0 is the base
+config itself (clipped into the box, with a warning when a value lies outside it - widen the box to
+re-measure such a setting); then the sampler (``--sampler``: TPE by default, CMA-ES for a continuous box,
+random; seeded by ``--seed``) proposes trials until the study holds ``1 + --trials`` of them. Optuna minimises
+the objective's figure (``score``, ``max_log`` or ``worst``); the best trial reported is chosen with the tie
+break by the score. The runs of a trial go to the engine (:mod:`experiments.engine`: a local Dask cluster
+of ``--workers`` processes, or ``--cluster``), ``--parallel-trials`` trials at a time (default: as many as
+keep the workers busy). Run a search on a shared machine under ``nice -n 19``.
 
 With ``--identify`` each trial runs the controller on a SINDYc model identified on that trial's own arm
 (:class:`ModelPerArm`: the shipped model's recipe, ~4 s per distinct arm, files in ``OUT/models``) instead of
@@ -40,27 +42,29 @@ With ``--statistic median`` a cell's value is the median over the seeds instead 
 runs spread by 0.5-1.6 mm, so for it the two agree; in the simulator one seed in a different regime - e.g.
 an arm that latches off the circle - can otherwise buy a good mean).
 
-Outputs in ``--out``: ``trials.csv`` (one row per trial: parameters, the six cell values (mean or median)
-and standard deviations over the seeds, score, max |ln| ratio, worst cell), ``runs.csv`` (one row per run),
-``best.json`` (the best trial under the objective, with its ``--set`` lines and a TOML snippet) and
-``search.json`` (the settings of the search).
+Outputs in ``--out`` (rewritten from the study after every trial, so they hold every driver's trials):
+``trials.csv`` (one row per finished trial: parameters, the six cell values (mean or median) and standard
+deviations over the seeds, score, max |ln| ratio, worst cell), ``runs.csv`` (one row per run), ``best.json``
+(the best trial under the objective, with its ``--set`` lines and a TOML snippet), ``search.png`` (the
+objective over trials, the parameter importances), ``search.json`` (the settings of the search) and
+``optuna.db`` (the study, unless ``--storage``; browse it with optuna-dashboard, ``docs/scale.md``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import hashlib
 import json
 import math
-import multiprocessing
-import os
 import signal
 import sys
+import threading
 import time
 import typing
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,16 +72,25 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
+from experiments.engine import Engine, TaskLost, add_engine_arguments, open_engine, warm_closed_loop
+from experiments.search import (
+    SAMPLERS,
+    STORAGE_FILE,
+    check_settings,
+    default_storage_url,
+    describe_url,
+    finished,
+    open_storage,
+    open_study,
+    plot_search,
+    run_trials,
+)
 
 if typing.TYPE_CHECKING:
     from experiments.identification import IdentificationParams
 
 GAINS = ("low", "medium", "high")
 PHASES = ("transient", "stable")
-MAX_WORKERS = 2  # the machine has two cores shared with real-time benchmarks
-# per-worker BLAS threads: the runs are parallel across processes already
-_SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                      "NUMBA_NUM_THREADS": "1"}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -185,25 +198,19 @@ class Param:
         if self.log and self.low <= 0:
             raise ConfigError(f"calibration parameter {self.key}: a log range needs low > 0, got {self.low}")
 
-    def from_unit(self, t: float) -> float | str:
-        """The value at unit-box coordinate t in [0, 1]."""
-        t = min(max(float(t), 0.0), 1.0)
+    def clip(self, value: float | str) -> float | str:
+        """``value`` clipped into the box (a choice must be one of the choices)."""
         if self.choices:
-            return self.choices[min(int(t * len(self.choices)), len(self.choices) - 1)]
-        if self.log:
-            return float(math.exp(math.log(self.low) + t * (math.log(self.high) - math.log(self.low))))
-        return float(self.low + t * (self.high - self.low))
-
-    def to_unit(self, value: float | str) -> float:
-        """The unit-box coordinate of ``value`` (clipped into the box; a choice maps to its bin centre)."""
-        if self.choices:
-            if value not in self.choices:
+            if str(value) not in self.choices:
                 raise ConfigError(f"calibration parameter {self.key}: {value!r} is not one of {self.choices}")
-            return (self.choices.index(value) + 0.5) / len(self.choices)
-        v = min(max(float(value), self.low), self.high)
-        if self.log:
-            return (math.log(v) - math.log(self.low)) / (math.log(self.high) - math.log(self.low))
-        return (v - self.low) / (self.high - self.low)
+            return str(value)
+        return min(max(float(value), self.low), self.high)
+
+    def suggest(self, trial: Any) -> float | str:
+        """The sampler's value of this parameter for an Optuna ``trial``."""
+        if self.choices:
+            return str(trial.suggest_categorical(self.key, list(self.choices)))
+        return float(trial.suggest_float(self.key, self.low, self.high, log=self.log))
 
     def describe(self) -> str:
         if self.choices:
@@ -214,7 +221,7 @@ class Param:
 # The space of docs/calibration.md: the arm's free parameters (fixed ones are geometry, masses, stiffnesses
 # chosen for the 1.5-3 Hz first mode, servo data, delay, noise) and the baseline controller's gains - the
 # third session's widened box (the fourth's searches used narrower boxes inside it). It holds every shipped
-# value (tested), so a plain `softsmith calibrate --trials 0 --refine 0` re-measures config/default.toml as is.
+# value (tested), so a plain `softsmith calibrate --trials 0` re-measures config/default.toml as is.
 DEFAULT_SPACE: tuple[Param, ...] = (
     Param("arm.backlash_rad", 0.0, 1.0),
     Param("arm.damping_ratio", 0.015, 0.2, log=True),
@@ -303,33 +310,28 @@ class RunJob:
     overrides: tuple[str, ...]
 
 
-_WORKER: dict[str, Any] = {}
+@dataclass(frozen=True)
+class RunPayload:
+    """What one baseline run needs on a worker: the trial's loaded config and the controller's model."""
+
+    trial: int
+    gain: str
+    seed: int
+    config: Any
+    model: Any
 
 
-def _init_worker(config_paths: tuple[str, ...], base_overrides: tuple[str, ...]) -> None:
-    from core.control.sindy import SindyModel
-    from core.run.config import load_run_config
-
-    _WORKER["paths"] = config_paths
-    _WORKER["base"] = base_overrides
-    config = load_run_config(config_paths, base_overrides)
-    _WORKER["model_path"] = config.model.resolved()
-    _WORKER["model"] = SindyModel.load(config.model.resolved())
-
-
-def run_job(job: RunJob) -> dict[str, Any]:
-    """One baseline run of one trial (in a worker); a failure is a row with the error, not an exception."""
-    from core.run.config import load_run_config
+def run_task(payload: RunPayload) -> dict[str, Any]:
+    """One baseline run of one trial (on a worker); a failure is a row with the error, not an exception."""
     from experiments.closed_loop import run_experiment
 
+    p = payload
     try:
-        config = load_run_config(_WORKER["paths"], (*_WORKER["base"], *job.overrides))
-        model = _WORKER["model"] if config.model.resolved() == _WORKER["model_path"] else None
-        result = run_experiment(config, method="baseline", gain=job.gain, seed=job.seed, model=model)
+        result = run_experiment(p.config, method="baseline", gain=p.gain, seed=p.seed, model=p.model)
     except Exception as exc:  # a setting that makes the loop diverge is a bad trial, not a crash of the search
-        return failed_run(job.trial, job.gain, job.seed, f"{type(exc).__name__}: {exc}")
+        return failed_run(p.trial, p.gain, p.seed, f"{type(exc).__name__}: {exc}")
     tracking = result.metrics.tracking_rms_mm
-    return {"trial": job.trial, "gain": job.gain, "seed": job.seed, "transient": tracking["transient"],
+    return {"trial": p.trial, "gain": p.gain, "seed": p.seed, "transient": tracking["transient"],
             "stable": tracking["stable"], "wall_s": result.wall_s, "error": ""}
 
 
@@ -342,8 +344,7 @@ def failed_run(trial: int, gain: str, seed: int, error: str) -> dict[str, Any]:
 @dataclass
 class Trial:
     index: int
-    stage: str  # "base", "random" or "refine"
-    unit: np.ndarray
+    stage: str  # "base" (the base config), else the sampler that proposed it ("tpe", "cmaes", "random")
     values: dict[str, float | str]
     overrides: tuple[str, ...]
     runs: list[dict[str, Any]] = field(default_factory=list)
@@ -352,6 +353,22 @@ class Trial:
     score: float = math.inf
     worst: float = math.inf
     max_log: float = math.inf
+
+
+def trial_attrs(trial: Trial) -> dict[str, Any]:
+    """What the study keeps of a trial besides its parameters (Optuna user attributes, JSON)."""
+    return {"stage": trial.stage, "overrides": list(trial.overrides), "runs": trial.runs, "model": trial.model_path,
+            "cells": {f"{g}/{p}": list(v) for (g, p), v in trial.cells.items()}, "score": trial.score,
+            "worst": trial.worst, "max_log": trial.max_log}
+
+
+def trial_from_study(frozen: Any) -> Trial:
+    """The :class:`Trial` of a finished Optuna trial (see :func:`trial_attrs`)."""
+    a = frozen.user_attrs
+    cells = {tuple(k.split("/", 1)): (float(v[0]), float(v[1]), int(v[2])) for k, v in a.get("cells", {}).items()}
+    return Trial(frozen.number, a.get("stage", "?"), dict(frozen.params), tuple(a.get("overrides", ())),
+                 list(a.get("runs", [])), a.get("model", ""), cells, float(a.get("score", math.inf)),
+                 float(a.get("worst", math.inf)), float(a.get("max_log", math.inf)))
 
 
 def identify_overrides(overrides: Iterable[str]) -> list[str]:
@@ -368,6 +385,13 @@ def identify_overrides(overrides: Iterable[str]) -> list[str]:
     return [*arm.values(), *MODEL_RECIPE_OVERRIDES]
 
 
+def identify_task(arm: Any, params: Any) -> Any:
+    """On a worker: the SINDYc model identified on ``arm`` with the excitation ``params``."""
+    from experiments.identification import identify_arm
+
+    return identify_arm(arm, params).model
+
+
 class ModelPerArm:
     """``--identify``: the controller's SINDYc model of each trial's own arm, as the lab would identify it.
 
@@ -375,83 +399,106 @@ class ModelPerArm:
     model was identified on; running the controller with that model would calibrate the model's mismatch
     along with the arm. With this, each trial's arm - the base config plus the trial's overrides plus
     :data:`experiments.identification.MODEL_RECIPE_OVERRIDES`, the recipe of the shipped model - is excited
-    and identified with the default excitation (:func:`experiments.identification.identify_arm`), and the
-    trial's runs load that model (a ``model.path`` override). Arms equal after the recipe (e.g. trials that
-    differ only in backlash or gains) share one model; the files go to ``folder``. The base trial of the
-    shipped arm re-identifies the shipped model itself (to the bit: ``tests/test_shipped_model.py``).
+    and identified with the default excitation (:func:`experiments.identification.identify_arm`; on the
+    engine when one is given), and the trial's runs load that model (a ``model.path`` override). Arms equal
+    after the recipe (e.g. trials that differ only in backlash or gains) share one model; the files go to
+    ``folder``, named by the arm (``model_<hash>.json``), so a resumed search finds the models it made. The
+    base trial of the shipped arm re-identifies the shipped model itself (to the bit:
+    ``tests/test_shipped_model.py``).
     """
 
     def __init__(self, config_paths: Sequence[str], base_overrides: Sequence[str], folder: Path,
-                 params: IdentificationParams | None = None) -> None:
+                 params: IdentificationParams | None = None, engine: Engine | None = None) -> None:
         from experiments.identification import IdentificationParams
 
         self.config_paths = tuple(config_paths)
         self.base_overrides = tuple(base_overrides)
         self.folder = Path(folder)
         self.params = params or IdentificationParams()  # the default excitation: the shipped model's
+        self.engine = engine
         self._paths: dict[str, Path] = {}
+        self._lock = threading.Lock()
 
     @property
     def identified(self) -> int:
-        """How many arms were identified so far."""
+        """How many arms were identified (or found identified) so far."""
         return len(self._paths)
 
     def model_path(self, trial_overrides: Sequence[str]) -> Path:
         """The model file of the arm of ``trial_overrides`` (identified on first use; raises what the
         identification raises)."""
         from core.run.config import load_run_config
-        from experiments.identification import MODEL_RECIPE_OVERRIDES, identify_arm
+        from experiments.identification import MODEL_RECIPE_OVERRIDES
 
         arm = load_run_config(self.config_paths,
-                                     (*self.base_overrides, *trial_overrides, *MODEL_RECIPE_OVERRIDES)).arm
-        key = repr(arm)
-        if key not in self._paths:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            path = self.folder / f"model_{len(self._paths):04d}.json"
-            identify_arm(arm, self.params).model.save(path)
-            self._paths[key] = path
-        return self._paths[key]
+                              (*self.base_overrides, *trial_overrides, *MODEL_RECIPE_OVERRIDES)).arm
+        key = repr((arm, self.params))
+        with self._lock:  # parallel trials: one identification per arm
+            if key not in self._paths:
+                path = self.folder / f"model_{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
+                if not path.exists():
+                    if self.engine is None:
+                        model = identify_task(arm, self.params)
+                    else:
+                        (model,) = self.engine.wait([self.engine.submit(identify_task, arm, self.params,
+                                                                        name="identify")])
+                        if isinstance(model, TaskLost):
+                            raise RuntimeError(f"the identification's worker was lost: {model.error}")
+                    self.folder.mkdir(parents=True, exist_ok=True)
+                    tmp = path.with_name(f".{path.name}.tmp")
+                    model.save(tmp)
+                    tmp.replace(path)
+                self._paths[key] = path
+            return self._paths[key]
 
 
 class Evaluator:
-    """Runs the jobs of a trial on a pool of at most 2 spawned workers (or in process with workers=1)."""
+    """Runs the jobs of a trial on the engine: each job's config (base files <- base overrides <- the
+    trial's) and its model are loaded here, once per distinct setting, and travel with the run."""
 
-    def __init__(self, config_paths: Sequence[str], base_overrides: Sequence[str], workers: int,
-                 models: ModelPerArm | None = None) -> None:
+    def __init__(self, engine: Engine, config_paths: Sequence[str], base_overrides: Sequence[str],
+                 models: ModelPerArm | None = None, stop: threading.Event | None = None) -> None:
+        self.engine = engine
         self.config_paths = tuple(config_paths)
         self.base_overrides = tuple(base_overrides)
-        self.workers = max(1, min(int(workers), MAX_WORKERS))
         self.models = models
-        self._pool: ProcessPoolExecutor | None = None
+        self.stop = stop
+        self._model_cache: dict[str, Any] = {}
 
-    def __enter__(self) -> Evaluator:
-        if self.workers > 1:
-            saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
-            os.environ.update({k: v for k, v in _SINGLE_THREAD_ENV.items() if saved[k] is None})
-            try:
-                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                                 initializer=_init_worker,
-                                                 initargs=(self.config_paths, self.base_overrides))
-                self._pool.submit(int, 0).result()  # start the workers while the environment is set
-            finally:
-                for k, v in saved.items():
-                    if v is None:
-                        os.environ.pop(k, None)
-        else:
-            _init_worker(self.config_paths, self.base_overrides)
-        return self
+    def _model(self, path: Path) -> Any:
+        from core.control.sindy import SindyModel
 
-    def __exit__(self, *exc: object) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(cancel_futures=True)  # waits for the running runs (< 1 s each), then the workers end
+        key = str(path)
+        if key not in self._model_cache:
+            self._model_cache[key] = SindyModel.load(path)
+        return self._model_cache[key]
 
     def run(self, jobs: list[RunJob]) -> list[dict[str, Any]]:
-        if self._pool is None:
-            return [run_job(j) for j in jobs]
-        return list(self._pool.map(run_job, jobs))
+        from core.run.config import load_run_config
+
+        rows: list[dict[str, Any] | None] = [None] * len(jobs)
+        payloads, where = [], []
+        configs: dict[tuple[str, ...], Any] = {}
+        for i, j in enumerate(jobs):
+            try:
+                if j.overrides not in configs:
+                    config = load_run_config(self.config_paths, (*self.base_overrides, *j.overrides))
+                    configs[j.overrides] = (config, self._model(config.model.resolved()))
+                config, model = configs[j.overrides]
+            except Exception as exc:  # a setting the config or the model file refuses: a bad trial
+                rows[i] = failed_run(j.trial, j.gain, j.seed, f"{type(exc).__name__}: {exc}")
+                continue
+            payloads.append(RunPayload(j.trial, j.gain, j.seed, config, model))
+            where.append(i)
+        futures = [self.engine.submit(run_task, p, name=f"trial{p.trial}-{p.gain}-seed{p.seed}") for p in payloads]
+        for i, out in zip(where, self.engine.wait(futures, stop=self.stop), strict=True):
+            j = jobs[i]
+            rows[i] = failed_run(j.trial, j.gain, j.seed, f"worker lost: {out.error}") if isinstance(out, TaskLost) \
+                else out
+        return [r for r in rows if r is not None]
 
 
-def evaluate(trial: Trial, evaluator: Evaluator, seeds: Sequence[int], paper: dict[tuple[str, str], float],
+def evaluate(trial: Trial, evaluator: Any, seeds: Sequence[int], paper: dict[tuple[str, str], float],
              statistic: str = "mean") -> Trial:
     overrides = trial.overrides
     if evaluator.models is not None:
@@ -477,73 +524,61 @@ def evaluate(trial: Trial, evaluator: Evaluator, seeds: Sequence[int], paper: di
 # the search
 
 
-def make_trial(index: int, stage: str, space: Sequence[Param], unit: np.ndarray) -> Trial:
-    unit = np.clip(np.asarray(unit, dtype=float), 0.0, 1.0)
-    values = {p.key: p.from_unit(t) for p, t in zip(space, unit, strict=True)}
-    overrides = tuple(override_text(p, values[p.key]) for p in space)
-    return Trial(index, stage, unit, values, overrides)
-
-
-def perturb(rng: np.random.Generator, space: Sequence[Param], unit: np.ndarray, step: float) -> np.ndarray:
-    """A neighbour of ``unit``: Gaussian of width ``step`` on numbers (reflected into [0, 1]); a categorical
-    coordinate moves to a random other choice with probability ``step``."""
-    out = unit.copy()
-    for i, p in enumerate(space):
-        if p.choices:
-            if rng.random() < step:
-                others = [c for c in p.choices if c != p.from_unit(unit[i])]
-                out[i] = p.to_unit(others[int(rng.integers(len(others)))])
-        else:
-            t = unit[i] + step * rng.standard_normal()
-            t = abs(t) if t < 0 else (2.0 - t if t > 1 else t)  # reflect at the walls
-            out[i] = min(max(t, 0.0), 1.0)
-    return out
+def base_params(space: Sequence[Param], base_config: Any) -> dict[str, float | str]:
+    """Trial 0: the base config's value of each parameter, clipped into its box."""
+    return {p.key: p.clip(current_value(base_config, p)) for p in space}
 
 
 def search(
     space: Sequence[Param],
-    evaluator: Evaluator,
+    evaluator: Any,
     *,
     base_config: Any,
     seeds: Sequence[int],
     paper: dict[tuple[str, str], float],
-    n_random: int,
-    n_refine: int,
-    rng_seed: int,
-    step: float = 0.15,
-    patience: int = 3,
+    n_trials: int,
+    study: Any = None,
+    sampler: str = "tpe",
+    rng_seed: int = 0,
     statistic: str = "mean",
     objective: str = "mean",
+    parallel: int = 1,
     on_trial: Callable[[Trial], None] = lambda t: None,
+    stop: threading.Event | None = None,
 ) -> list[Trial]:
-    """Base trial, ``n_random`` uniform trials, then ``n_refine`` refinement rounds (one trial each) around
-    the best so far under ``objective``; returns every trial in order (see the module doc)."""
+    """Trial 0 = the base config (if the study is new), then sampled trials until ``study`` holds
+    ``1 + n_trials`` finished ones; returns them all in order (see the module doc). Without ``study``: a new
+    one in memory, with ``sampler`` seeded by ``rng_seed``."""
+    import optuna
+
+    from experiments.search import make_sampler
+
     check_objective(objective)
-    rng = np.random.default_rng(rng_seed)
-    trials: list[Trial] = []
+    base = base_params(space, base_config)
+    if study is None:
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        study = optuna.create_study(direction="minimize", sampler=make_sampler(sampler, rng_seed, x0=_x0(space, base)))
+    if not study.trials:
+        study.enqueue_trial(base, user_attrs={"stage": "base"})
+    figure = OBJECTIVE_FIGURES[objective]
 
-    def run(unit: np.ndarray, stage: str) -> Trial:
-        t = evaluate(make_trial(len(trials), stage, space, unit), evaluator, seeds, paper, statistic)
-        trials.append(t)
-        on_trial(t)
-        return t
+    def run(ot: Any) -> float:
+        values = {p.key: p.suggest(ot) for p in space}
+        stage = ot.user_attrs.get("stage", sampler)
+        t = Trial(ot.number, stage, values, tuple(override_text(p, values[p.key]) for p in space))
+        evaluate(t, evaluator, seeds, paper, statistic)
+        for k, v in trial_attrs(t).items():
+            ot.set_user_attr(k, v)
+        return float(getattr(t, figure))
 
-    base_unit = np.array([p.to_unit(current_value(base_config, p)) for p in space])
-    best = run(base_unit, "base")
-    for _ in range(n_random):
-        t = run(rng.random(len(space)), "random")
-        if objective_key(t, objective) < objective_key(best, objective):
-            best = t
-    stale = 0
-    for _ in range(n_refine):
-        t = run(perturb(rng, space, best.unit, step), "refine")
-        if objective_key(t, objective) < objective_key(best, objective):
-            best, stale = t, 0
-        else:
-            stale += 1
-            if stale >= patience:
-                step, stale = step / 2.0, 0
-    return trials
+    run_trials(study, run, total=1 + n_trials, parallel=parallel,
+               on_trial=lambda ft: on_trial(trial_from_study(ft)), stop=stop)
+    return [trial_from_study(ft) for ft in finished(study)]
+
+
+def _x0(space: Sequence[Param], base: dict[str, float | str]) -> dict[str, float]:
+    """CMA-ES's start: the base trial's continuous parameters."""
+    return {p.key: float(base[p.key]) for p in space if not p.choices}
 
 
 def check_objective(objective: str) -> None:
@@ -672,10 +707,14 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
     from common.config import add_config_arguments
     from core.run.flags import add_run_flags
 
-    parser.add_argument("--trials", type=int, default=40, help="random trials after the base trial (default 40)")
-    parser.add_argument("--refine", type=int, default=20, help="local refinement trials (default 20)")
+    parser.add_argument("--trials", type=int, default=60,
+                        help="the search's goal: trials after the base trial (default 60); a resumed study runs the "
+                        "ones it lacks")
     parser.add_argument("--seeds", default="0-2", help="seeds averaged per cell, e.g. 0-4 or 0,3,5 (default 0-2)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the search's own random draws (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sampler (default 0)")
+    parser.add_argument("--sampler", default="tpe", choices=SAMPLERS,
+                        help="Optuna's sampler: tpe (default), cmaes (CMA-ES from the base trial; for a continuous "
+                        "box) or random")
     parser.add_argument("--statistic", default="mean", choices=STATISTICS,
                         help="a cell's value over the seeds: mean (as the paper reports) or median (robust to one "
                         "seed in a different regime; the paper's spread is small enough that the two agree)")
@@ -691,13 +730,41 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         "recipe, ~4 s per distinct arm; models in OUT/models) instead of using the shipped one: "
                         "needed when the search changes the arm's mechanics")
     add_run_flags(parser, ("duration",))
-    parser.add_argument("--workers", type=int, default=MAX_WORKERS, help=f"worker processes, at most {MAX_WORKERS}")
+    add_engine_arguments(parser)
+    parser.add_argument("--parallel-trials", type=int, default=None, metavar="P",
+                        help="trials evaluated at once (default: enough to keep the workers busy)")
     parser.add_argument("--out", default="runs/calibrate", help="output folder (default runs/calibrate)")
+    parser.add_argument("--storage", default=None, metavar="URL",
+                        help="the Optuna study's database, any SQLAlchemy URL (default: sqlite:///OUT/optuna.db)")
+    parser.add_argument("--study-name", default="calibrate", metavar="NAME",
+                        help="the study in the storage (default calibrate); drivers with one name share a search")
     add_config_arguments(parser)
 
 
 def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
+
+
+def write_outputs(out: Path, space: Sequence[Param], trials: Sequence[Trial], paper: dict[tuple[str, str], float],
+                  objective: str) -> Trial:
+    """trials.csv, runs.csv and best.json from the finished trials (each via a temporary name); the best."""
+    best = best_trial(trials, objective)
+    for name, write in (("trials.csv", lambda path: write_trials_csv(path, space, trials)),
+                        ("runs.csv", lambda path: write_runs_csv(path, trials)),
+                        ("best.json", lambda path: path.write_text(
+                            json.dumps(best_record(space, best, paper, objective), indent=1)))):
+        tmp = out / f".{name}.tmp"
+        write(tmp)
+        tmp.replace(out / name)
+    return best
+
+
+def _parallel_trials(requested: int | None, engine: Engine, runs_per_trial: int) -> int:
+    if requested is not None:
+        if requested < 1:
+            raise ConfigError(f"--parallel-trials must be >= 1, got {requested}")
+        return requested
+    return max(1, engine.n_threads() // runs_per_trial)
 
 
 def calibrate(args: argparse.Namespace) -> int:
@@ -706,8 +773,8 @@ def calibrate(args: argparse.Namespace) -> int:
     from core.run.config import RunConfig, load_run_config
     from core.run.flags import run_overrides
 
-    if args.trials < 0 or args.refine < 0:
-        raise ConfigError("--trials and --refine must be >= 0")
+    if args.trials < 0:
+        raise ConfigError("--trials must be >= 0")
     space = tuple(parse_param(p) for p in args.param) if args.param else DEFAULT_SPACE
     keys = [p.key for p in space]
     if len(set(keys)) != len(keys):
@@ -717,13 +784,14 @@ def calibrate(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds)
     base_overrides = run_overrides(args)  # --duration is the alias of protocol.duration_s
     base_config = load_run_config(args.config, base_overrides)
+    base = base_params(space, base_config)
     for p in space:
         # trial 0 is the base config clipped into the box: say so, or a --trials 0 re-measure silently
         # measures another setting than the one given with --set
         v = current_value(base_config, p)
         if not p.choices and not p.low <= float(v) <= p.high:
             print(f"softsmith calibrate: warning: the base value {v:g} of {p.key} is outside the box "
-                  f"[{p.low:g}, {p.high:g}]; trial 0 uses {p.from_unit(p.to_unit(v)):g}", file=sys.stderr)
+                  f"[{p.low:g}, {p.high:g}]; trial 0 uses {base[p.key]:g}", file=sys.stderr)
     if args.identify and base_config.model.path:
         raise ConfigError(f"--identify identifies each trial's model; it cannot be combined with --set model.path "
                           f"or a config that names one (model.path = {base_config.model.path!r})")
@@ -736,41 +804,68 @@ def calibrate(args: argparse.Namespace) -> int:
               "arm", file=sys.stderr)
     paper = paper_baseline_row()
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    models = ModelPerArm(args.config, base_overrides, out / "models") if args.identify else None
-    (out / "search.json").write_text(json.dumps({
-        "space": [p.describe() for p in space], "seeds": list(seeds), "trials": args.trials, "refine": args.refine,
-        "search_seed": args.seed, "statistic": args.statistic, "objective": args.objective,
-        "identify": bool(args.identify),
-        "config": list(args.config), "overrides": base_overrides,
-        "paper_mm": {f"{g}/{p}": paper[(g, p)] for g in GAINS for p in PHASES},
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-    }, indent=1))
-    trials: list[Trial] = []
-    total = 1 + args.trials + args.refine
-    with tqdm(total=total, desc="softsmith calibrate", unit="trial", file=sys.stderr, disable=None) as bar:
+    # what the objective means: a study that holds other settings is refused (the sampler may change)
+    settings = {
+        "space": [p.describe() for p in space], "seeds": list(seeds), "statistic": args.statistic,
+        "objective": args.objective, "identify": bool(args.identify), "config": list(args.config),
+        "config_sha256": [hashlib.sha256(Path(c).read_bytes()).hexdigest() for c in args.config],
+        "overrides": list(base_overrides),
+    }
+    stop = threading.Event()
+    with contextlib.ExitStack() as stack:
+        # the storage (a lab's, or the folder's from an earlier search) is opened and its study's settings
+        # checked, and the engine reached, before anything is written
+        url = args.storage or default_storage_url(out)
+        storage = open_storage(url) if args.storage or (out / STORAGE_FILE).exists() else None
+        if storage is not None:
+            check_settings(storage, args.study_name, settings)
+        engine = stack.enter_context(open_engine(args.cluster, args.workers))
+        made_out = not out.exists()
+        out.mkdir(parents=True, exist_ok=True)
+        try:
+            storage = storage or open_storage(url)
+            study, new = open_study(storage, args.study_name, settings, sampler=args.sampler, seed=args.seed,
+                                    x0=_x0(space, base))
+        except ConfigError:
+            if made_out and not any(out.iterdir()):
+                out.rmdir()
+            raise
+        done = len(finished(study))
+        print(f"study {args.study_name!r} in {describe_url(url)}: " + (
+            "new" if new else f"resumed, {done} finished trial{'s' if done != 1 else ''} of {len(study.trials)}"),
+            file=sys.stderr)
+        (out / "search.json").write_text(json.dumps({
+            **settings, "trials": args.trials, "sampler": args.sampler, "search_seed": args.seed,
+            "storage": describe_url(url), "study_name": args.study_name,
+            "paper_mm": {f"{g}/{p}": paper[(g, p)] for g in GAINS for p in PHASES},
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }, indent=1))
+        engine.warm(warm_closed_loop)
+        models = ModelPerArm(args.config, base_overrides, out / "models", engine=engine) if args.identify else None
+        evaluator = Evaluator(engine, args.config, base_overrides, models, stop)
+        parallel = _parallel_trials(args.parallel_trials, engine, len(GAINS) * len(seeds))
+        figure = OBJECTIVE_FIGURES[args.objective]
+        bar = stack.enter_context(tqdm(total=1 + args.trials, initial=min(done, 1 + args.trials),
+                                       desc="softsmith calibrate", unit="trial", file=sys.stderr, disable=None))
+
         def on_trial(t: Trial) -> None:
-            trials.append(t)
-            best = best_trial(trials, args.objective)
-            figure = OBJECTIVE_FIGURES[args.objective]
+            # written after every trial, from the study: an interrupted search keeps what it found
+            best = write_outputs(out, space, [trial_from_study(ft) for ft in finished(study)], paper, args.objective)
             bar.set_postfix({figure: f"{getattr(t, figure):.3f}",
                              "best": "/".join(f"{v:.3f}" for v in objective_key(best, args.objective))})
             bar.update(1)
-            # written after every trial: an interrupted search keeps what it found
-            write_trials_csv(out / "trials.csv", space, trials)
-            write_runs_csv(out / "runs.csv", trials)
-            (out / "best.json").write_text(json.dumps(best_record(space, best, paper, args.objective), indent=1))
 
-        # SIGTERM ends the search like Ctrl-C: the pool is shut down on the way out, no orphaned workers
+        # SIGTERM ends the search like Ctrl-C: the trials in flight are marked failed, the engine is closed
         previous = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
-            with Evaluator(args.config, base_overrides, args.workers, models) as evaluator:
-                search(space, evaluator, base_config=base_config, seeds=seeds, paper=paper, n_random=args.trials,
-                       n_refine=args.refine, rng_seed=args.seed, statistic=args.statistic,
-                       objective=args.objective, on_trial=on_trial)
+            trials = search(space, evaluator, base_config=base_config, seeds=seeds, paper=paper,
+                            n_trials=args.trials, study=study, sampler=args.sampler, statistic=args.statistic,
+                            objective=args.objective, parallel=parallel, on_trial=on_trial, stop=stop)
         finally:
             signal.signal(signal.SIGTERM, previous)
-    best = best_trial(trials, args.objective)
+    best = write_outputs(out, space, trials, paper, args.objective)
+    png = plot_search(study, out / "search.png", value_label=f"objective {args.objective} ({figure})",
+                      title=f"softsmith calibrate: {len(trials)} trials, {args.sampler}, seeds {args.seeds}")
     print(f"best trial {best.index} ({best.stage}) over seeds {','.join(map(str, seeds))}:")
     print(format_cells(best, paper))
     print("\n".join(f"--set {o}" for o in best.overrides))
@@ -778,5 +873,5 @@ def calibrate(args: argparse.Namespace) -> int:
     if best.model_path:
         print(f"its model: {best.model_path}; the shipped one is regenerated for it by\n  softsmith identify "
               + " ".join(f"--set {o}" for o in identify_overrides((*base_overrides, *best.overrides))))
-    print(f"results: {out / 'trials.csv'}, {out / 'runs.csv'}, {out / 'best.json'}")
+    print(f"results: {out / 'trials.csv'}, {out / 'runs.csv'}, {out / 'best.json'}, {png}")
     return 0

@@ -215,6 +215,8 @@ def open_engine(cluster: str | None = None, workers: int | None = None, *, strea
     from distributed import Client
 
     stream = stream or sys.stderr
+    if logging.getLogger().getEffectiveLevel() > logging.DEBUG:  # the scheduler's INFO lines, unless -v
+        logging.getLogger("distributed").setLevel(logging.WARNING)
     address = resolve_cluster(cluster)
     if workers is not None and int(workers) < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")

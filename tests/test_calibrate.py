@@ -1,4 +1,5 @@
-"""softsmith calibrate: the score against hand-computed numbers, the parameter space, a tiny end-to-end search."""
+"""softsmith calibrate: the score against hand-computed numbers, the parameter space, the Optuna search on a
+known objective, a tiny end-to-end search, its resumption after an interrupt, and bad storage URLs."""
 
 from __future__ import annotations
 
@@ -34,7 +35,6 @@ from experiments.calibrate import (
     paper_baseline_row,
     parse_param,
     parse_seeds,
-    perturb,
     score,
     search,
     worst_cell,
@@ -87,7 +87,7 @@ def test_max_objective_is_the_largest_absolute_log_ratio():
 
 def _trial(index: int, factors: dict[tuple[str, str], float]) -> Trial:
     sim = {k: PAPER[k] * factors.get(k, 1.0) for k in PAPER}
-    return Trial(index, "random", np.zeros(1), {}, (), score=score(sim, PAPER), worst=worst_cell(sim, PAPER),
+    return Trial(index, "tpe", {}, (), score=score(sim, PAPER), worst=worst_cell(sim, PAPER),
                  max_log=max_log_ratio(sim, PAPER))
 
 
@@ -146,7 +146,8 @@ class _FakeEvaluator:
 def test_the_search_moves_to_the_optimum_of_its_objective(objective, optimum):
     space = (Param("arm.backlash_rad", 0.0, 1.0),)
     trials = search(space, _FakeEvaluator(), base_config=SimpleNamespace(arm=SimpleNamespace(backlash_rad=0.9)),
-                    seeds=(0, 1), paper=PAPER, n_random=5, n_refine=25, rng_seed=0, objective=objective)
+                    seeds=(0, 1), paper=PAPER, n_trials=30, rng_seed=0, objective=objective)
+    assert len(trials) == 31 and trials[0].stage == "base" and trials[0].values == {"arm.backlash_rad": 0.9}
     best = best_trial(trials, objective)
     assert best.values["arm.backlash_rad"] == pytest.approx(optimum, abs=0.03)
     b = float(best.overrides[0].split("=")[1])  # the value the runs saw (the --set text, 6 digits)
@@ -184,16 +185,21 @@ def test_median_statistic():
 
 
 def test_parameter_box_and_choices():
+    import optuna
+
     p = Param("controller.stsmc.k1", 0.1, 10.0, log=True)
-    assert p.from_unit(0.5) == pytest.approx(1.0)
-    assert p.from_unit(0.0) == pytest.approx(0.1) and p.from_unit(1.0) == pytest.approx(10.0)
-    assert p.to_unit(1.0) == pytest.approx(0.5)
-    assert p.to_unit(100.0) == 1.0  # clipped into the box
-    lin = Param("arm.backlash_rad", 0.0, 0.5)
-    assert lin.from_unit(0.2) == pytest.approx(0.1)
+    assert p.clip(100.0) == 10.0 and p.clip(0.01) == 0.1 and p.clip(1.5) == 1.5  # clipped into the box
     c = Param("controller.stsmc.discretisation", choices=("explicit", "implicit"))
-    assert c.from_unit(0.1) == "explicit" and c.from_unit(0.9) == "implicit"
-    assert c.from_unit(c.to_unit("implicit")) == "implicit"
+    assert c.clip("implicit") == "implicit"
+    with pytest.raises(ConfigError, match="not one of"):
+        c.clip("exact")
+    # what Optuna samples: the box (log-uniform for a log parameter) and the choices
+    trial = optuna.create_study().ask()
+    assert p.low <= p.suggest(trial) <= p.high and c.suggest(trial) in c.choices
+    assert trial.distributions == {
+        p.key: optuna.distributions.FloatDistribution(0.1, 10.0, log=True),
+        c.key: optuna.distributions.CategoricalDistribution(["explicit", "implicit"]),
+    }
     with pytest.raises(ConfigError):
         Param("arm.backlash_rad", 1.0, 0.5)
     with pytest.raises(ConfigError):
@@ -226,7 +232,7 @@ def test_overrides_are_valid_set_lines():
 
 
 def test_the_default_space_holds_every_shipped_value():
-    """So trial 0 of a plain re-measure (--trials 0 --refine 0) is config/default.toml itself, unclipped."""
+    """So trial 0 of a plain re-measure (--trials 0) is config/default.toml itself, unclipped."""
     shipped = load_run_config()
     for p in DEFAULT_SPACE:
         assert p.low <= current_value(shipped, p) <= p.high, p.key
@@ -237,15 +243,15 @@ def test_integer_choices_are_bare_numbers_and_the_base_value_is_one_of_them():
     assert override_text(steps, "3") == "controller.estimator.backtracking_steps=3"
     assert load_run_config((), [override_text(steps, "3")]).controller.estimator.backtracking_steps == 3
     assert current_value(load_run_config(), steps) == "0"  # default.toml: off
-    assert steps.from_unit(steps.to_unit(current_value(load_run_config(), steps))) == "0"
+    assert steps.clip(current_value(load_run_config(), steps)) == "0"  # a valid base trial for Optuna
     with pytest.raises(ConfigError, match="is an integer; choice 'many' is not"):
         override_text(Param("controller.estimator.backtracking_steps", choices=("0", "many")), "many")
 
 
 def test_tiny_search_end_to_end(tmp_path: Path, capsys):
-    """Base + 1 random + 1 refinement trial on 4 s runs; the files agree with each other and with the paper."""
+    """Base + 2 sampled trials on 4 s runs; the files agree with each other and with the paper."""
     out = tmp_path / "cal"
-    rc = main(["calibrate", "--trials", "1", "--refine", "1", "--seeds", "0", "--duration", "4", "--workers", "1",
+    rc = main(["calibrate", "--trials", "2", "--seeds", "0", "--duration", "4", "--workers", "1",
                "--set", "trajectory.spiral_s=2.5", "--set", "protocol.transient_end_s=3",
                "--param", "controller.stsmc.k1=1:2:log", "--param", "arm.backlash_rad=0:0.3",
                "--out", str(out)])
@@ -254,7 +260,7 @@ def test_tiny_search_end_to_end(tmp_path: Path, capsys):
         trials = list(csv.DictReader(fh))
     with (out / "runs.csv").open() as fh:
         runs = list(csv.DictReader(fh))
-    assert [t["stage"] for t in trials] == ["base", "random", "refine"]
+    assert [t["stage"] for t in trials] == ["base", "tpe", "tpe"]
     assert len(runs) == 3 * len(GAINS)
     assert all(r["error"] == "" for r in runs)
     # the base trial holds the config's values (default.toml: k1 = 1.45, backlash 0.26 - clipped into the box)
@@ -280,8 +286,14 @@ def test_tiny_search_end_to_end(tmp_path: Path, capsys):
     # default.toml's k1 (3.02) is outside the box [1, 2]: trial 0 runs the clipped value, and says so
     assert "of controller.stsmc.k1 is outside the box [1, 2]; trial 0 uses 2" in captured.err
     assert "[controller.stsmc]" in printed and "k1 = [" in printed and "--set arm.backlash_rad=" in printed
-    search = json.loads((out / "search.json").read_text())
-    assert search["seeds"] == [0] and len(search["space"]) == 2
+    settings = json.loads((out / "search.json").read_text())
+    assert settings["seeds"] == [0] and len(settings["space"]) == 2 and settings["sampler"] == "tpe"
+    assert (out / "search.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import optuna
+
+    study = optuna.load_study(study_name="calibrate", storage=f"sqlite:///{out / 'optuna.db'}")
+    assert [t.number for t in study.trials] == [0, 1, 2]
+    assert [t.value for t in study.trials] == pytest.approx([float(t["score"]) for t in trials], abs=1e-6)
 
 
 def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys):
@@ -294,16 +306,23 @@ def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys):
     assert "invalid choice: 'median'" in capsys.readouterr().err
 
 
-def test_refinement_steps_stay_in_the_box_and_are_seeded():
-    space = (Param("a.b", 0.0, 1.0), Param("c.d", choices=("x", "y")))
-    u = np.array([0.95, 0.25])
-    assert np.array_equal(perturb(np.random.default_rng(3), space, u, 0.2),
-                          perturb(np.random.default_rng(3), space, u, 0.2))
-    rng = np.random.default_rng(4)
-    steps = np.array([perturb(rng, space, u, 0.5) for _ in range(200)])
-    assert steps.min() >= 0.0 and steps.max() <= 1.0
-    assert set(steps[:, 1]) <= {0.25, 0.75}  # a choice moves to a bin centre
-    assert 0.25 < np.mean(steps[:, 1] == 0.75) < 0.75  # switched with probability ~ step
+def test_the_search_is_seeded_and_stays_in_the_box():
+    space = (Param("arm.backlash_rad", 0.0, 1.0), Param("controller.stsmc.discretisation",
+                                                        choices=("explicit", "implicit")))
+    base = SimpleNamespace(arm=SimpleNamespace(backlash_rad=0.9),
+                           controller=SimpleNamespace(stsmc=SimpleNamespace(discretisation="explicit")))
+
+    def values(seed, sampler):
+        trials = search(space, _FakeEvaluator(), base_config=base, seeds=(0,), paper=PAPER, n_trials=12,
+                        rng_seed=seed, sampler=sampler)
+        return [t.values for t in trials]
+
+    for sampler in ("tpe", "random"):
+        first = values(3, sampler)
+        assert first == values(3, sampler)  # one seed, one sequence
+        assert first != values(4, sampler)
+        assert all(0.0 <= v["arm.backlash_rad"] <= 1.0 for v in first)
+        assert {v["controller.stsmc.discretisation"] for v in first} <= {"explicit", "implicit"}
 
 
 def test_model_per_arm_identifies_each_distinct_arm_once(tmp_path: Path):
@@ -340,12 +359,12 @@ def test_evaluate_runs_each_trial_on_its_arms_model_and_a_refused_arm_is_a_faile
             return Path("/m/model_0000.json")
 
     ev = _RecordingEvaluator(Models())
-    trial = evaluate(Trial(0, "base", np.zeros(1), {}, ("arm.pretension_n=1",)), ev, (0, 1), PAPER)
+    trial = evaluate(Trial(0, "base", {}, ("arm.pretension_n=1",)), ev, (0, 1), PAPER)
     assert len(ev.jobs) == 6 and all(j.overrides == ("arm.pretension_n=1", "model.path=/m/model_0000.json")
                                      for j in ev.jobs)
     assert trial.model_path == "/m/model_0000.json" and math.isfinite(trial.score)
     ev.jobs.clear()
-    bad = evaluate(Trial(1, "random", np.zeros(1), {}, ("arm.pretension_n=99",)), ev, (0, 1), PAPER)
+    bad = evaluate(Trial(1, "tpe", {}, ("arm.pretension_n=99",)), ev, (0, 1), PAPER)
     assert ev.jobs == [] and bad.score == math.inf and len(bad.runs) == 6
     assert all(r["error"] == "identification: ConfigError: refused" for r in bad.runs)
 
@@ -353,7 +372,7 @@ def test_evaluate_runs_each_trial_on_its_arms_model_and_a_refused_arm_is_a_faile
 def test_calibrate_identify_re_identifies_the_shipped_model_on_the_shipped_arm(tmp_path: Path, capsys):
     """--identify: the base trial's arm is the shipped arm, so its model is the shipped model to the bit."""
     out = tmp_path / "cal"
-    rc = main(["calibrate", "--identify", "--trials", "0", "--refine", "0", "--seeds", "0", "--duration", "4",
+    rc = main(["calibrate", "--identify", "--trials", "0", "--seeds", "0", "--duration", "4",
                "--workers", "1", "--set", "trajectory.spiral_s=2.5", "--set", "protocol.transient_end_s=3",
                "--param", "arm.pretension_n=1:3", "--out", str(out)])
     assert rc == 0
@@ -377,7 +396,7 @@ def test_identify_overrides_keep_the_last_arm_setting_and_end_with_the_recipe():
 def test_mechanics_without_identify_warn_and_identify_refuses_a_given_model(tmp_path: Path, capsys):
     assert main(["calibrate", "--identify", "--set", "model.path=x.json", "--out", str(tmp_path)]) == 2
     assert "cannot be combined with --set model.path" in capsys.readouterr().err
-    rc = main(["calibrate", "--trials", "0", "--refine", "0", "--seeds", "0", "--duration", "2", "--workers", "1",
+    rc = main(["calibrate", "--trials", "0", "--seeds", "0", "--duration", "2", "--workers", "1",
                "--set", "trajectory.spiral_s=2.5", "--set", "protocol.transient_end_s=1",
                "--param", "arm.pretension_n=1:3", "--param", "arm.backlash_rad=0:0.5", "--out", str(tmp_path)])
     assert rc == 0
