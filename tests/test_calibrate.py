@@ -402,3 +402,91 @@ def test_mechanics_without_identify_warn_and_identify_refuses_a_given_model(tmp_
     assert rc == 0
     err = capsys.readouterr().err
     assert "warning: arm.pretension_n change the arm the controller's model was identified on" in err
+
+
+_TINY = ["--seeds", "0", "--duration", "4", "--workers", "1", "--set", "trajectory.spiral_s=2.5", "--set",
+         "protocol.transient_end_s=3", "--param", "controller.stsmc.k1=1:4:log", "--param", "arm.backlash_rad=0:0.5"]
+
+
+def test_an_interrupted_search_resumes_from_its_storage(tmp_path: Path):
+    """Ctrl-C after N finished trials; a rerun of the same command goes on from trial N: the finished trials
+    are kept as they were, the count goes on, and the best trial is the best of all (so never worse)."""
+    import subprocess
+    import sys
+    import time
+
+    import optuna
+    import psutil
+
+    out = tmp_path / "cal"
+    cmd = [sys.executable, "-m", "common.cli", "calibrate", "--trials", "5", "--out", str(out), *_TINY]
+    url = f"sqlite:///{out / 'optuna.db'}"
+
+    def complete() -> list:
+        if not (out / "optuna.db").exists():
+            return []
+        try:
+            study = optuna.load_study(study_name="calibrate", storage=url)
+        except KeyError:  # not created yet
+            return []
+        return [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while len(complete()) < 2:
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.1)
+    children = psutil.Process(proc.pid).children(recursive=True)  # the local cluster's processes
+    proc.send_signal(2)  # SIGINT: Ctrl-C
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "softsmith calibrate: interrupted" in err
+    _, alive = psutil.wait_procs(children, timeout=15)  # the cluster's processes end with the driver
+    assert not alive, [" ".join(c.cmdline()) for c in alive]
+    before = {t.number: (t.params, t.value) for t in complete()}
+    study = optuna.load_study(study_name="calibrate", storage=url)
+    assert 2 <= len(before) < 6
+    assert {t.state for t in study.trials} <= {optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL}
+    best_before = min(v for _, v in before.values())
+    with (out / "trials.csv").open() as fh:  # the outputs written after each trial hold what was finished
+        assert {int(r["trial"]) for r in csv.DictReader(fh)} == set(before)
+
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"resumed, {len(before)} finished trials" in proc.stderr
+    after = {t.number: (t.params, t.value) for t in complete()}
+    assert len(after) == 6  # the goal: the base + 5
+    assert {n: after[n] for n in before} == before  # kept as they were
+    assert min(set(after) - set(before)) > max(before)  # the count goes on
+    best = json.loads((out / "best.json").read_text())
+    assert best["score"] == min(v for _, v in after.values()) <= best_before
+    assert best["trial"] == min(after, key=lambda n: (after[n][1], n))
+
+
+def test_a_storage_that_cannot_be_opened_names_itself_and_nothing_is_written(tmp_path: Path, capsys):
+    out = tmp_path / "cal"
+    bad = f"sqlite:///{tmp_path / 'no' / 'such' / 'dir' / 'x.db'}"
+    assert main(["calibrate", "--storage", bad, "--out", str(out), *_TINY]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot open the optuna storage {bad}" in err
+    assert main(["calibrate", "--storage", "postgresql://lab:secret@127.0.0.1:1/optuna", "--out", str(out),
+                 *_TINY]) == 2
+    err = capsys.readouterr().err
+    assert "cannot open the optuna storage postgresql://lab:***@127.0.0.1:1/optuna" in err and "secret" not in err
+    assert main(["calibrate", "--storage", "nonsense", "--out", str(out), *_TINY]) == 2
+    assert "cannot open the optuna storage nonsense" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_study_of_other_settings_is_refused_before_any_run(tmp_path: Path, capsys):
+    import optuna
+
+    out = tmp_path / "cal"
+    out.mkdir()
+    storage = optuna.storages.RDBStorage(f"sqlite:///{out / 'optuna.db'}")
+    study = optuna.create_study(storage=storage, study_name="calibrate")
+    study.set_user_attr("settings", {"seeds": [7], "objective": "max"})
+    assert main(["calibrate", "--out", str(out), *_TINY]) == 2
+    err = capsys.readouterr().err
+    assert "holds a search with other settings" in err and "seeds" in err and "objective" in err
+    assert sorted(p.name for p in out.iterdir()) == ["optuna.db"]
