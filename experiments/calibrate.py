@@ -59,7 +59,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import signal
 import sys
 import threading
 import time
@@ -72,18 +71,17 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
-from experiments.engine import Engine, TaskLost, add_engine_arguments, open_engine, warm_closed_loop
+from experiments.engine import Engine, TaskLost, add_engine_arguments, warm_closed_loop
 from experiments.search import (
-    SAMPLERS,
     STORAGE_FILE,
-    check_settings,
-    default_storage_url,
+    add_search_arguments,
     describe_url,
     finished,
-    open_storage,
-    open_study,
+    open_search,
+    parallel_trials,
     plot_search,
     run_trials,
+    sigterm_as_interrupt,
 )
 
 if typing.TYPE_CHECKING:
@@ -712,9 +710,6 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         "ones it lacks")
     parser.add_argument("--seeds", default="0-2", help="seeds averaged per cell, e.g. 0-4 or 0,3,5 (default 0-2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sampler (default 0)")
-    parser.add_argument("--sampler", default="tpe", choices=SAMPLERS,
-                        help="Optuna's sampler: tpe (default), cmaes (CMA-ES from the base trial; for a continuous "
-                        "box) or random")
     parser.add_argument("--statistic", default="mean", choices=STATISTICS,
                         help="a cell's value over the seeds: mean (as the paper reports) or median (robust to one "
                         "seed in a different regime; the paper's spread is small enough that the two agree)")
@@ -731,18 +726,9 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         "needed when the search changes the arm's mechanics")
     add_run_flags(parser, ("duration",))
     add_engine_arguments(parser)
-    parser.add_argument("--parallel-trials", type=int, default=None, metavar="P",
-                        help="trials evaluated at once (default: enough to keep the workers busy)")
+    add_search_arguments(parser, default_study="calibrate", storage_default="sqlite:///OUT/optuna.db")
     parser.add_argument("--out", default="runs/calibrate", help="output folder (default runs/calibrate)")
-    parser.add_argument("--storage", default=None, metavar="URL",
-                        help="the Optuna study's database, any SQLAlchemy URL (default: sqlite:///OUT/optuna.db)")
-    parser.add_argument("--study-name", default="calibrate", metavar="NAME",
-                        help="the study in the storage (default calibrate); drivers with one name share a search")
     add_config_arguments(parser)
-
-
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
 
 
 def write_outputs(out: Path, space: Sequence[Param], trials: Sequence[Trial], paper: dict[tuple[str, str], float],
@@ -757,14 +743,6 @@ def write_outputs(out: Path, space: Sequence[Param], trials: Sequence[Trial], pa
         write(tmp)
         tmp.replace(out / name)
     return best
-
-
-def _parallel_trials(requested: int | None, engine: Engine, runs_per_trial: int) -> int:
-    if requested is not None:
-        if requested < 1:
-            raise ConfigError(f"--parallel-trials must be >= 1, got {requested}")
-        return requested
-    return max(1, engine.n_threads() // runs_per_trial)
 
 
 def calibrate(args: argparse.Namespace) -> int:
@@ -813,27 +791,11 @@ def calibrate(args: argparse.Namespace) -> int:
     }
     stop = threading.Event()
     with contextlib.ExitStack() as stack:
-        # the storage (a lab's, or the folder's from an earlier search) is opened and its study's settings
-        # checked, and the engine reached, before anything is written
-        url = args.storage or default_storage_url(out)
-        storage = open_storage(url) if args.storage or (out / STORAGE_FILE).exists() else None
-        if storage is not None:
-            check_settings(storage, args.study_name, settings)
-        engine = stack.enter_context(open_engine(args.cluster, args.workers))
-        made_out = not out.exists()
-        out.mkdir(parents=True, exist_ok=True)
-        try:
-            storage = storage or open_storage(url)
-            study, new = open_study(storage, args.study_name, settings, sampler=args.sampler, seed=args.seed,
-                                    x0=_x0(space, base))
-        except ConfigError:
-            if made_out and not any(out.iterdir()):
-                out.rmdir()
-            raise
+        found = stack.enter_context(open_search(
+            storage=args.storage, default_db=out / STORAGE_FILE, study_name=args.study_name, settings=settings,
+            sampler=args.sampler, seed=args.seed, x0=_x0(space, base), cluster=args.cluster, workers=args.workers))
+        engine, study, url = found.engine, found.study, found.url
         done = len(finished(study))
-        print(f"study {args.study_name!r} in {describe_url(url)}: " + (
-            "new" if new else f"resumed, {done} finished trial{'s' if done != 1 else ''} of {len(study.trials)}"),
-            file=sys.stderr)
         (out / "search.json").write_text(json.dumps({
             **settings, "trials": args.trials, "sampler": args.sampler, "search_seed": args.seed,
             "storage": describe_url(url), "study_name": args.study_name,
@@ -843,7 +805,7 @@ def calibrate(args: argparse.Namespace) -> int:
         engine.warm(warm_closed_loop)
         models = ModelPerArm(args.config, base_overrides, out / "models", engine=engine) if args.identify else None
         evaluator = Evaluator(engine, args.config, base_overrides, models, stop)
-        parallel = _parallel_trials(args.parallel_trials, engine, len(GAINS) * len(seeds))
+        parallel = parallel_trials(args.parallel_trials, engine, len(GAINS) * len(seeds))
         figure = OBJECTIVE_FIGURES[args.objective]
         bar = stack.enter_context(tqdm(total=1 + args.trials, initial=min(done, 1 + args.trials),
                                        desc="softsmith calibrate", unit="trial", file=sys.stderr, disable=None))
@@ -855,14 +817,10 @@ def calibrate(args: argparse.Namespace) -> int:
                              "best": "/".join(f"{v:.3f}" for v in objective_key(best, args.objective))})
             bar.update(1)
 
-        # SIGTERM ends the search like Ctrl-C: the trials in flight are marked failed, the engine is closed
-        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-        try:
+        with sigterm_as_interrupt():
             trials = search(space, evaluator, base_config=base_config, seeds=seeds, paper=paper,
                             n_trials=args.trials, study=study, sampler=args.sampler, statistic=args.statistic,
                             objective=args.objective, parallel=parallel, on_trial=on_trial, stop=stop)
-        finally:
-            signal.signal(signal.SIGTERM, previous)
     best = write_outputs(out, space, trials, paper, args.objective)
     png = plot_search(study, out / "search.png", value_label=f"objective {args.objective} ({figure})",
                       title=f"softsmith calibrate: {len(trials)} trials, {args.sampler}, seeds {args.seeds}")

@@ -23,12 +23,15 @@ optuna.db --host 127.0.0.1``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
+import sys
 import threading
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -123,6 +126,85 @@ def open_study(storage: Any, name: str, settings: dict[str, Any], *, sampler: st
         study.set_user_attr("settings", json.loads(json.dumps(settings)))
     study.sampler = make_sampler(sampler, seed + len(study.trials), x0=x0)
     return study, not existed
+
+
+@dataclass
+class Search:
+    """An open search: the engine its trials run on, the Optuna study, where it is kept, whether it is new."""
+
+    engine: Any
+    study: Any
+    url: str
+    new: bool
+
+
+@contextlib.contextmanager
+def open_search(*, storage: str | None, default_db: Path, study_name: str, settings: dict[str, Any], sampler: str,
+                seed: int, x0: dict[str, Any] | None = None, cluster: str | None = None, workers: int | None = None
+                ) -> Iterator[Search]:
+    """The storage (``storage``, else the SQLite file ``default_db``) and the engine of a search, reached
+    before anything is written: a storage that cannot be opened, a study of other settings or an unreachable
+    cluster leave no file behind (a folder made here for ``default_db`` is removed again)."""
+    from experiments.engine import open_engine
+
+    url = storage or f"sqlite:///{Path(default_db).resolve()}"
+    opened = open_storage(url) if storage or Path(default_db).exists() else None
+    if opened is not None:
+        check_settings(opened, study_name, settings)
+    with open_engine(cluster, workers) as engine:
+        folder = Path(default_db).parent
+        made = not folder.exists()
+        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            opened = opened or open_storage(url)
+            study, new = open_study(opened, study_name, settings, sampler=sampler, seed=seed, x0=x0)
+        except ConfigError:
+            if made and not any(folder.iterdir()):
+                folder.rmdir()
+            raise
+        done = len(finished(study))
+        print(f"study {study_name!r} in {describe_url(url)}: " + (
+            "new" if new else f"resumed, {done} finished trial{'s' if done != 1 else ''} of {len(study.trials)}"),
+            file=sys.stderr, flush=True)
+        yield Search(engine, study, url, new)
+
+
+def add_search_arguments(parser: Any, *, default_study: str, storage_default: str) -> None:
+    """``--sampler``, ``--storage``, ``--study-name`` and ``--parallel-trials`` (a command adds ``--trials``)."""
+    parser.add_argument("--sampler", default="tpe", choices=SAMPLERS,
+                        help="Optuna's sampler: tpe (default), cmaes (CMA-ES from the start; for a continuous box) "
+                        "or random")
+    parser.add_argument("--storage", default=None, metavar="URL",
+                        help=f"the Optuna study's database, any SQLAlchemy URL (default: {storage_default})")
+    parser.add_argument("--study-name", default=default_study, metavar="NAME",
+                        help=f"the study in the storage (default {default_study}); drivers with one name share "
+                        "a search")
+    parser.add_argument("--parallel-trials", type=int, default=None, metavar="P",
+                        help="trials evaluated at once (default: enough to keep the workers busy)")
+
+
+def parallel_trials(requested: int | None, engine: Any, tasks_per_trial: int) -> int:
+    """``--parallel-trials``, or as many trials as the cluster's threads can run at once (at least 1)."""
+    if requested is not None:
+        if requested < 1:
+            raise ConfigError(f"--parallel-trials must be >= 1, got {requested}")
+        return requested
+    return max(1, engine.n_threads() // max(1, tasks_per_trial))
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM ends a search like Ctrl-C (the trials in flight marked failed, the engine closed); restored after."""
+    import signal
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def finished(study: Any) -> list[Any]:
@@ -251,5 +333,5 @@ def plot_search(study: Any, path: Path, *, title: str, value_label: str) -> Path
 
 
 __all__ = ["SAMPLERS", "default_storage_url", "describe_url", "open_storage", "make_sampler", "check_settings",
-           "open_study",
+           "open_study", "Search", "open_search", "sigterm_as_interrupt", "add_search_arguments", "parallel_trials",
            "finished", "run_trials", "plot_search"]

@@ -7,14 +7,17 @@ is fixed at 80). This command does that stage:
 
 1. load the recording (:func:`experiments.recordings.load_recording`: a trace ``.npz`` or an ``.mcap``);
 2. split it by time: the first ``1 - holdout`` for tuning, the rest held out;
-3. :func:`experiments.tuning.tune` on the first part: random search from the config's predictor
-   settings, each candidate scored by the *prequential* XY RMS error (replay online: predict
-   y_hat_k ~ x_{k+D} - x_k, then learn the pair of tick k), after a warm-up;
+3. :func:`experiments.tuning.tune` on the first part: an Optuna search (TPE by default) in a log box
+   around the config's predictor settings, each candidate scored by the *prequential* XY RMS error
+   (replay online: predict y_hat_k ~ x_{k+D} - x_k, then learn the pair of tick k), after a warm-up; the
+   replays run on the engine (a local Dask cluster, or ``--cluster``), the study is kept in
+   ``<fragment>-optuna.db`` (or ``--storage``), so an interrupted tuning resumes;
 4. score the start and the tuned settings on the held-out part (fresh predictor, same replay), next to
    No-Pred (the error of predicting no motion);
 5. write the TOML fragment (``[predictor.normalisation]``, ``[predictor.krlst]``) that ``--config``
-   accepts, the figure (error of every trial against each parameter), the trials (CSV) and a summary
-   (JSON) next to it, and print the table.
+   accepts, the figure (error of every trial against each parameter), the search's figure (the error over
+   trials, the parameter importances: ``-search.png``), the trials (CSV) and a summary (JSON) next to it,
+   and print the table.
 
 The fragment holds the tuned values of *one* feature method (the normalisation of the command
 features depends on it); its header says which, and from what recording.
@@ -23,11 +26,13 @@ features depends on it); its header says which, and from what recording.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import hashlib
 import json
 import math
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -43,12 +48,21 @@ from core.predict.smith import PredictorParams
 from core.run.config import RunConfig, check_choice, load_run_config
 from core.run.flags import add_run_flags, flag_settings
 from experiments import tuning
+from experiments.engine import add_engine_arguments
 from experiments.recordings import load_recording
-from experiments.tuning import Recording, TuneResult, prequential_xy_rms_mm, with_method
+from experiments.search import (
+    add_search_arguments,
+    describe_url,
+    finished,
+    open_search,
+    parallel_trials,
+    plot_search,
+    sigterm_as_interrupt,
+)
+from experiments.tuning import Recording, TuneResult, parameter_columns, prequential_xy_rms_mm, with_method
 
 #: ticks each part must score after the warm-up (fewer make the RMS a noisy verdict)
 MIN_SCORED_TICKS = 50
-POSE_COMPONENTS = ("x", "y", "z", "rx", "ry", "rz")
 
 
 @dataclass(frozen=True)
@@ -64,20 +78,8 @@ class TuneReport:
     held_out_mm: dict[str, float]  # the same on the held-out part
 
 
-def tune_recording(
-    rec: Recording,
-    config: RunConfig,
-    *,
-    method: str = "ldn3",
-    trials: int = 60,
-    seed: int = 0,
-    holdout: float = 0.5,
-    warmup_ticks: int = 250,
-    tune_budget: bool = False,
-    progress: Callable[[int, float], None] | None = None,
-) -> TuneReport:
-    """Tune on the first ``1 - holdout`` of ``rec``, score start and tuned settings on the rest."""
-    check_choice("method", method, METHODS)
+def split_recording(rec: Recording, holdout: float, warmup_ticks: int) -> tuple[Recording, Recording]:
+    """(tuning part, held-out part); a split that leaves a part too short to score is a ConfigError."""
     if not 0 < holdout < 1:
         raise ConfigError(f"--holdout must be in (0, 1), got {holdout}")
     if warmup_ticks < 0:
@@ -90,8 +92,28 @@ def tune_recording(
                 f"the {name} has {part.pose.shape[0]} ticks; with a {warmup_ticks}-tick warm-up and D = "
                 f"{rec.delay_ticks} it needs at least {need}: use a longer recording, a shorter --warmup or "
                 f"another --holdout")
+    return first, held_out
+
+
+def tune_recording(
+    rec: Recording,
+    config: RunConfig,
+    *,
+    method: str = "ldn3",
+    trials: int = 60,
+    seed: int = 0,
+    holdout: float = 0.5,
+    warmup_ticks: int = 250,
+    tune_budget: bool = False,
+    progress: Callable[[int, float], None] | None = None,
+    **search: Any,
+) -> TuneReport:
+    """Tune on the first ``1 - holdout`` of ``rec``, score start and tuned settings on the rest; ``search``
+    (engine, study, sampler, parallel, stop) goes to :func:`experiments.tuning.tune`."""
+    check_choice("method", method, METHODS)
+    first, held_out = split_recording(rec, holdout, warmup_ticks)
     result = tuning.tune(first, config, method=method, trials=trials, seed=seed, tune_budget=tune_budget,
-                         progress=progress, warmup_ticks=warmup_ticks)
+                         progress=progress, warmup_ticks=warmup_ticks, **search)
     start = with_method(config.predictor, method)
     start_ho, no_pred_ho = prequential_xy_rms_mm(held_out, start, config, warmup_ticks=warmup_ticks)
     tuned_ho, _ = prequential_xy_rms_mm(held_out, result.best, config, warmup_ticks=warmup_ticks)
@@ -131,21 +153,6 @@ def fragment_toml(params: PredictorParams, header: list[str]) -> str:
         lines += ["", f"[predictor.{name}]"]
         lines += [f"{f.name} = {_toml_value(getattr(section, f.name))}" for f in fields(section)]
     return "\n".join(lines) + "\n"
-
-
-def parameter_columns(params: PredictorParams) -> dict[str, float]:
-    """The tuned knobs of ``params`` as named scalars (what the figure and the CSV show)."""
-    n, k = params.normalisation, params.krlst
-    out: dict[str, float] = {}
-    for group in ("pose_scale", "velocity_scale", "target_scale"):
-        values = np.broadcast_to(np.asarray(getattr(n, group), float), (6,))
-        out.update({f"{group}.{c}": float(v) for c, v in zip(POSE_COMPONENTS, values, strict=True)})
-    out.update({f"feature_scale[{i}]": float(v) for i, v in enumerate(n.feature_scale)})
-    out["length_scale"] = k.length_scale
-    out["regularization"] = k.regularization
-    out["1 - forgetting"] = 1.0 - k.forgetting
-    out["budget"] = float(k.budget)
-    return out
 
 
 def trial_table(trials: list[tuple[PredictorParams, float]]) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -242,8 +249,10 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget", type=int, default=None, metavar="N",
                         help="KRLST dictionary size M, fixed during the search (default: the config's)")
     parser.add_argument("--tune-budget", action="store_true", help="let the search vary M as well")
-    parser.add_argument("--trials", type=int, default=60, metavar="N", help="random-search trials (default 60)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random search")
+    parser.add_argument("--trials", type=int, default=60, metavar="N",
+                        help="the search's goal: trials after the start (default 60); a resumed study runs the ones it "
+                        "lacks")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sampler (default 0)")
     parser.add_argument("--holdout", type=float, default=0.5, metavar="FRACTION",
                         help="last part of the recording held out for the evaluation (default 0.5)")
     parser.add_argument("--warmup", type=float, default=5.0, metavar="S",
@@ -255,6 +264,8 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the TOML fragment (default runs/tune-<recording>-<method>.toml); the figure (.png), "
                         "the trials (-trials.csv) and a summary (.json) go next to it")
     add_config_arguments(parser)
+    add_engine_arguments(parser)
+    add_search_arguments(parser, default_study="tune", storage_default="sqlite:///<fragment>-optuna.db")
     parser.add_argument("--json", action="store_true", help="print one JSON summary object last")
 
 
@@ -279,15 +290,34 @@ def tune(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"tune-{path.stem}-{method}.toml"
     stream = sys.stderr if args.json else sys.stdout
 
-    # tqdm decides itself (disable=None): a bar on a terminal, nothing in a log file
-    with tqdm(total=args.trials, desc="softsmith tune", unit="trial", file=sys.stderr, disable=None) as bar:
-        def progress(done: int, best_mm: float) -> None:
-            bar.update(done - bar.n)
+    split_recording(rec, args.holdout, warmup_ticks)  # a bad split is refused before the search opens
+    # what the score means: a study that holds other settings is refused
+    start = tuning.with_method(config.predictor, method)
+    settings = {"recording_sha256": _sha256(path), "method": method, "holdout": args.holdout,
+                "warmup_ticks": warmup_ticks, "tune_budget": bool(args.tune_budget), "start": repr(start),
+                "config": {k: repr(v) for k, v in sorted(vars(config).items()) if k != "predictor"}}
+    stop = threading.Event()
+    with contextlib.ExitStack() as stack:
+        found = stack.enter_context(open_search(
+            storage=args.storage, default_db=out.with_name(out.stem + "-optuna.db"), study_name=args.study_name,
+            settings=settings, sampler=args.sampler, seed=args.seed,
+            x0=tuning.start_values(start, tuning.knobs(start, tune_budget=args.tune_budget)),
+            cluster=args.cluster, workers=args.workers))
+        done = max(0, len(finished(found.study)) - 1)
+        # tqdm decides itself (disable=None): a bar on a terminal, nothing in a log file
+        bar = stack.enter_context(tqdm(total=args.trials, initial=min(done, args.trials), desc="softsmith tune",
+                                       unit="trial", file=sys.stderr, disable=None))
+
+        def progress(i: int, best_mm: float) -> None:
+            bar.update(i - bar.n)
             bar.set_postfix_str(f"best {best_mm:.3f} mm")
 
-        report = tune_recording(rec, config, method=method, trials=args.trials, seed=args.seed,
-                                holdout=args.holdout, warmup_ticks=warmup_ticks, tune_budget=args.tune_budget,
-                                progress=progress)
+        with sigterm_as_interrupt():
+            report = tune_recording(rec, config, method=method, trials=args.trials, seed=args.seed,
+                                    holdout=args.holdout, warmup_ticks=warmup_ticks, tune_budget=args.tune_budget,
+                                    progress=progress, engine=found.engine, study=found.study,
+                                    sampler=args.sampler,
+                                    parallel=parallel_trials(args.parallel_trials, found.engine, 1), stop=stop)
 
     n = rec.pose.shape[0]
     sources = ["config/default.toml", *map(str, args.config), *(f"--set {o}" for o in args.overrides)]
@@ -311,6 +341,9 @@ def tune(args: argparse.Namespace) -> int:
                       f"softsmith tune {method}: prequential XY RMS of {len(report.result.trials)} settings "
                       f"on the tuning part of {path.name}")
     csv_path = write_trials_csv(report.result.trials, out.with_name(out.stem + "-trials.csv"))
+    search_png = plot_search(found.study, out.with_name(out.stem + "-search.png"), value_label="XY RMS (mm)",
+                             title=f"softsmith tune {method}: {len(report.result.trials)} trials, {args.sampler}, "
+                             f"on the tuning part of {path.name}")
     summary = {
         "recording": str(path),
         "method": method,
@@ -323,13 +356,15 @@ def tune(args: argparse.Namespace) -> int:
         "fragment": str(out),
         "figure": str(png),
         "trials_csv": str(csv_path),
+        "search_figure": str(search_png),
+        "storage": describe_url(found.url),
     }
     out.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     print(format_table(report), file=stream)
     if h["tuned"] >= h["start"]:
         print("warning: the tuned settings do not beat the start on the held-out part (they fit the tuning part "
               "only): use a longer recording or fewer trials", file=stream)
-    print(f"config fragment: {out}\nfigure: {png}\ntrials: {csv_path}", file=stream)
+    print(f"config fragment: {out}\nfigure: {png}, {search_png}\ntrials: {csv_path}", file=stream)
     if args.json:
         print(json.dumps(summary))
     return 0

@@ -3,15 +3,19 @@
 A recording gives, per tick k, the measured pose x_k and the applied command u_k. Replaying them through
 the observer and a fresh :class:`LearnedSmithPredictor` - predict y_hat_k, then learn the pair of tick k,
 exactly the online order - gives the *prequential* modelling error: XY RMS of y_hat_k - (x_{k+D} - x_k)
-over the ticks after a warm-up. The search varies the normalisation scales (as factors on the current
-ones), the kernel length scale, the regularisation and the forgetting factor (and optionally the budget)
-with a random log-uniform search around the current values, keeping the best.
+over the ticks after a warm-up. The search (Optuna, :mod:`experiments.search`) varies the normalisation
+scales, the kernel length scale, the regularisation and the forgetting factor (and optionally the budget),
+each in a log box around the starting value (:func:`knobs`); trial 0 is the start itself. Each trial is one
+replay, run on the engine (:mod:`experiments.engine`); the recording travels with it.
 """
 
 from __future__ import annotations
 
+import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -82,35 +86,86 @@ def with_method(params: PredictorParams, method: str) -> PredictorParams:
     return replace(params, features=replace(params.features, method=method)) if method else params
 
 
-def perturbed(
-    params: PredictorParams, rng: np.random.Generator, *, spread: float, tune_budget: bool
-) -> PredictorParams:
-    """A random neighbour of ``params``: each knob multiplied by exp(U(-spread, spread))."""
+#: log half-widths of the boxes around the start: factors exp(+-SPREAD) on scales and the length scale,
+#: exp(+-2 SPREAD) on the regularisation and on 1 - forgetting (the old random search's widest draws)
+SPREAD = 1.5
+POSE_COMPONENTS = ("x", "y", "z", "rx", "ry", "rz")
+_GROUPS = ("pose_scale", "velocity_scale", "target_scale")
 
-    def f() -> float:
-        return float(np.exp(rng.uniform(-spread, spread)))
 
-    n = params.normalisation
-    k = params.krlst
-    norm = replace(
-        n,
-        pose_scale=tuple(v * f() for v in _per_group(n.pose_scale)),
-        velocity_scale=tuple(v * f() for v in _per_group(n.velocity_scale)),
-        feature_scale=tuple(v * f() for v in n.feature_scale),
-        target_scale=tuple(v * f() for v in _per_group(n.target_scale)),
-    )
-    forgetting = 1.0 - min((1.0 - k.forgetting) * f() ** 2, 0.2)
-    krlst = replace(k, length_scale=k.length_scale * f(), regularization=k.regularization * f() ** 2,
-                    forgetting=forgetting)
+@dataclass(frozen=True)
+class Knob:
+    """One tuned number: its name (a trials.csv column), its log box and whether it is an integer."""
+
+    name: str
+    low: float
+    high: float
+    integer: bool = False
+
+
+def knobs(start: PredictorParams, *, tune_budget: bool) -> list[Knob]:
+    """The search space around ``start`` (see :data:`SPREAD`); a knob that is 0 at the start is not tuned."""
+    f, f2 = math.exp(SPREAD), math.exp(2 * SPREAD)
+    n, k = start.normalisation, start.krlst
+    out = []
+    for group in _GROUPS:
+        for c, v in zip(POSE_COMPONENTS, _per_group(getattr(n, group)), strict=True):
+            out.append(Knob(f"{group}.{c}", v / f, v * f))
+    out += [Knob(f"feature_scale[{i}]", v / f, v * f) for i, v in enumerate(n.feature_scale)]
+    out.append(Knob("length_scale", k.length_scale / f, k.length_scale * f))
+    out.append(Knob("regularization", k.regularization / f2, k.regularization * f2))
+    if 1.0 - k.forgetting > 0:
+        low = (1.0 - k.forgetting) / f2
+        out.append(Knob("1 - forgetting", low, max(min((1.0 - k.forgetting) * f2, 0.2), low * 1.0001)))
     if tune_budget:
-        krlst = replace(krlst, budget=int(np.clip(round(k.budget * f()), 10, 400)))
-    return replace(params, normalisation=norm, krlst=krlst)
+        out.append(Knob("budget", max(10, math.floor(k.budget / f)), min(400, math.ceil(k.budget * f)), integer=True))
+    return [kn for kn in out if kn.low > 0]
 
 
 def _per_group(values: tuple[float, ...]) -> tuple[float, ...]:
-    """A 1-or-6-valued scale as 6 values, so that every component gets its own random factor."""
-    v = np.broadcast_to(np.asarray(values, float), (6,))
-    return tuple(v)
+    """A 1-or-6-valued scale as 6 values, so that every component is a knob of its own."""
+    return tuple(np.broadcast_to(np.asarray(values, float), (6,)))
+
+
+def parameter_columns(params: PredictorParams) -> dict[str, float]:
+    """The tuned knobs of ``params`` as named scalars (what the figure and the CSV show)."""
+    n, k = params.normalisation, params.krlst
+    out: dict[str, float] = {}
+    for group in _GROUPS:
+        out.update({f"{group}.{c}": float(v) for c, v in zip(POSE_COMPONENTS, _per_group(getattr(n, group)),
+                                                             strict=True)})
+    out.update({f"feature_scale[{i}]": float(v) for i, v in enumerate(n.feature_scale)})
+    out["length_scale"] = k.length_scale
+    out["regularization"] = k.regularization
+    out["1 - forgetting"] = 1.0 - k.forgetting
+    out["budget"] = float(k.budget)
+    return out
+
+
+def start_values(start: PredictorParams, space: list[Knob]) -> dict[str, float]:
+    """Trial 0: the start's value of every knob."""
+    cols = parameter_columns(start)
+    return {kn.name: (int(cols[kn.name]) if kn.integer else float(cols[kn.name])) for kn in space}
+
+
+def with_values(start: PredictorParams, values: dict[str, float]) -> PredictorParams:
+    """``start`` with the knobs of ``values`` set (the others as they were)."""
+    n, k = start.normalisation, start.krlst
+
+    def group(name: str, current: tuple[float, ...]) -> tuple[float, ...]:
+        keys = [f"{name}.{c}" for c in POSE_COMPONENTS]
+        if not any(key in values for key in keys):
+            return current
+        return tuple(float(values.get(key, v)) for key, v in zip(keys, _per_group(current), strict=True))
+
+    norm = replace(n, **{g: group(g, getattr(n, g)) for g in _GROUPS},
+                   feature_scale=tuple(float(values.get(f"feature_scale[{i}]", v)) for i, v in
+                                       enumerate(n.feature_scale)))
+    krlst = replace(k, length_scale=float(values.get("length_scale", k.length_scale)),
+                    regularization=float(values.get("regularization", k.regularization)),
+                    forgetting=1.0 - float(values.get("1 - forgetting", 1.0 - k.forgetting)),
+                    budget=int(values.get("budget", k.budget)))
+    return replace(start, normalisation=norm, krlst=krlst)
 
 
 @dataclass(frozen=True)
@@ -120,6 +175,16 @@ class TuneResult:
     start_mm: float
     no_pred_mm: float
     trials: list[tuple[PredictorParams, float]]
+
+
+def tune_task(rec: Recording, params: PredictorParams, config: RunConfig, warmup_ticks: int) -> tuple[float, float]:
+    """One trial on a worker: (prequential XY RMS, No-Pred XY RMS) in mm; inf if the learner diverges."""
+    from common.errors import NumericalError
+
+    try:
+        return prequential_xy_rms_mm(rec, params, config, warmup_ticks=warmup_ticks)
+    except NumericalError:
+        return math.inf, math.nan
 
 
 def tune(
@@ -132,31 +197,68 @@ def tune(
     tune_budget: bool = False,
     progress: Callable[[int, float], None] | None = None,
     warmup_ticks: int = 250,
+    engine: Any = None,
+    study: Any = None,
+    sampler: str = "tpe",
+    parallel: int | None = None,
+    stop: threading.Event | None = None,
 ) -> TuneResult:
-    """Random search from ``config.predictor``: first wide (spread 1.5), then around the best (0.5).
+    """Optuna search from ``config.predictor`` (the start is trial 0) until ``study`` holds ``1 + trials``
+    finished trials; each scored by :func:`prequential_xy_rms_mm` over the ticks after ``warmup_ticks``.
 
-    Every candidate is scored by :func:`prequential_xy_rms_mm` over the ticks after ``warmup_ticks``.
-    """
+    ``progress(i, best_mm)`` after the i-th trial past the start. ``engine``: where the replays run (None: a
+    local cluster opened here); ``study``: an Optuna study (None: a new one in memory, ``sampler`` seeded by
+    ``seed``). A candidate the predictor's parameters refuse is pruned and does not count."""
+    import contextlib
+
+    import optuna
+
+    from experiments.engine import TaskLost, open_engine
+    from experiments.search import finished, make_sampler, run_trials
+
     if trials < 1:
         raise ConfigError(f"trials must be >= 1, got {trials}")
-    rng = np.random.default_rng(seed)
     start = with_method(config.predictor, method)
-    start_mm, no_pred_mm = prequential_xy_rms_mm(rec, start, config, warmup_ticks=warmup_ticks)
-    best, best_mm = start, start_mm
-    history: list[tuple[PredictorParams, float]] = [(start, start_mm)]
-    for i in range(trials):
-        spread = 1.5 if i < trials // 2 else 0.5
-        cand = perturbed(best, rng, spread=spread, tune_budget=tune_budget)
-        try:
-            mm, _ = prequential_xy_rms_mm(rec, cand, config, warmup_ticks=warmup_ticks)
-        except ConfigError:
-            continue
-        history.append((cand, mm))
-        if mm < best_mm:
-            best, best_mm = cand, mm
-        if progress is not None:
-            progress(i + 1, best_mm)
-    return TuneResult(best, best_mm, start_mm, no_pred_mm, history)
+    space = knobs(start, tune_budget=tune_budget)
+    base = start_values(start, space)
+    if study is None:
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        study = optuna.create_study(direction="minimize", sampler=make_sampler(sampler, seed, x0=base))
+    if not study.trials:
+        study.enqueue_trial(base, user_attrs={"stage": "start"})
+    with contextlib.ExitStack() as stack:
+        if engine is None:
+            engine = stack.enter_context(open_engine(quiet=True))
+
+        def objective(trial: Any) -> float:
+            values = {kn.name: (trial.suggest_int(kn.name, int(kn.low), int(kn.high), log=True) if kn.integer else
+                                trial.suggest_float(kn.name, kn.low, kn.high, log=True)) for kn in space}
+            try:
+                cand = with_values(start, values)
+            except ConfigError as exc:  # a combination the parameters refuse
+                raise optuna.TrialPruned(str(exc)) from exc
+            task = engine.submit(tune_task, rec, cand, config, warmup_ticks, name=f"tune{trial.number}")
+            (out,) = engine.wait([task], stop=stop)
+            if isinstance(out, TaskLost):
+                raise RuntimeError(f"the replay of trial {trial.number} was lost: {out.error}")
+            mm, no_pred = out
+            trial.set_user_attr("no_pred_mm", no_pred)
+            return float(mm)
+
+        def on_trial(frozen: Any) -> None:
+            done = finished(study)
+            if progress is not None and len(done) > 1:
+                progress(len(done) - 1, min(t.value for t in done))
+
+        run_trials(study, objective, total=1 + trials, parallel=parallel or engine.n_threads(),
+                   on_trial=on_trial, stop=stop)
+    done = finished(study)
+    history = [(with_values(start, t.params), float(t.value)) for t in done]
+    first = next((t for t in done if t.user_attrs.get("stage") == "start"), done[0])
+    best = min(done, key=lambda t: (t.value, t.number))
+    return TuneResult(with_values(start, best.params), float(best.value), float(first.value),
+                      float(first.user_attrs["no_pred_mm"]), history)
 
 
-__all__ = ["Recording", "prequential_xy_rms_mm", "tune", "TuneResult", "FeatureParams"]
+__all__ = ["Recording", "prequential_xy_rms_mm", "knobs", "Knob", "parameter_columns", "with_values", "tune",
+           "tune_task", "TuneResult", "FeatureParams"]

@@ -150,4 +150,6 @@ def test_bad_arguments_end_with_one_line(recording, tmp_path, capsys):
     assert "tunes a learned predictor" in capsys.readouterr().err
     assert main(["tune", str(recording), "--budget", "0", "--out", str(out)]) == 2
     assert "krlst.budget" in capsys.readouterr().err
-    assert not out.exists()
+    assert main(["tune", str(recording), "--storage", "sqlite:////no/such/dir/t.db", "--out", str(out)]) == 2
+    assert "cannot open the optuna storage sqlite:////no/such/dir/t.db" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())  # no fragment, no study file
