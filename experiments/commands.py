@@ -1,4 +1,5 @@
-"""CLI handlers for the in-process jobs: ``experiment`` (one run) and ``demo`` (every method at one gain)."""
+"""CLI handlers for ``experiment`` (one run, in process) and ``demo`` (every method at one gain, a batch of runs
+on the engine: :mod:`experiments.engine`)."""
 
 from __future__ import annotations
 
@@ -63,27 +64,49 @@ def experiment(args: argparse.Namespace) -> int:
 
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
+    from experiments.engine import add_engine_arguments
+
     add_run_flags(parser, ("gain", "trajectory", "duration"))
     add_seed_argument(parser)
     add_config_arguments(parser)
+    add_engine_arguments(parser)
     parser.add_argument("--out", default="runs", help="parent folder of the demo's folder (default runs/)")
 
 
-def demo(args: argparse.Namespace) -> int:
-    """One run per method at one gain, in process; a table and one comparison figure."""
+def demo_task(config, model, method: str, seed: int):
+    """One method's run of the demo, on a worker: the closed loop with the driver's config and model."""
     from experiments.closed_loop import run_experiment
+
+    return run_experiment(config, method=method, seed=seed, model=model)
+
+
+def demo(args: argparse.Namespace) -> int:
+    """One run per method at one gain, on the engine; a table and one comparison figure."""
+    from tqdm import tqdm
+
+    from core.control.sindy import SindyModel
+    from experiments.engine import EngineError, TaskLost, open_engine, warm_closed_loop
     from experiments.plots import plot_comparison
 
     config = load_run_config(args.config, run_overrides(args))
+    model = SindyModel.load(config.model.resolved())
     gain = gain_of(config)
     print(f"softsmith demo: the simulated two-module arm, {config.trajectory.name}, {gain} gain, "
-          f"seed {args.seed}, {config.protocol.duration_s:g} s per run, each method in process")
-    rows, traces = [], {}
-    for method in METHOD_CHOICES:
-        result = run_experiment(config, method=method, seed=args.seed)
-        rows.append(result.summary())
-        traces[method] = result.trace
-        print(f"  {method:<9} done in {result.wall_s:.2f} s", flush=True)
+          f"seed {args.seed}, {config.protocol.duration_s:g} s per run, the methods in parallel", flush=True)
+    results = {}
+    with open_engine(args.cluster, args.workers) as engine:
+        engine.warm(warm_closed_loop)
+        futures = [engine.submit(demo_task, config, model, m, args.seed, name=f"demo-{m}") for m in METHOD_CHOICES]
+        with tqdm(total=len(futures), desc="softsmith demo", unit="run", file=sys.stderr, disable=None) as bar:
+            for i, result in engine.as_completed(futures):
+                method = METHOD_CHOICES[i]
+                if isinstance(result, TaskLost):
+                    raise EngineError(f"the {method} run was lost: {result.error}")
+                results[method] = result
+                bar.update(1)
+                print(f"  {method:<9} done in {result.wall_s:.2f} s", file=sys.stderr, flush=True)
+    rows = [results[m].summary() for m in METHOD_CHOICES]
+    traces = {m: results[m].trace for m in METHOD_CHOICES}
     print_table(rows)
     out = Path(args.out) / f"demo-{gain}-seed{args.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,25 @@
+"""softsmith demo: every method at one gain, run on the engine (a local cluster of two workers); each row of
+its metrics.json equals the same run computed here in process (the oracle)."""
+
+from __future__ import annotations
+
+import json
+
+from common.cli import main
+from core.run.config import METHOD_CHOICES, load_run_config
+from experiments.closed_loop import run_experiment
+
+
+def test_demo_runs_every_method_on_the_engine_and_equals_the_in_process_runs(tmp_path, capsys):
+    rc = main(["demo", "--gain", "high", "--duration", "2", "--seed", "4", "--workers", "2", "--out", str(tmp_path)])
+    assert rc == 0
+    captured = capsys.readouterr()
+    assert "a local Dask cluster of 2 worker processes" in captured.err
+    (folder,) = tmp_path.iterdir()
+    rows = json.loads((folder / "metrics.json").read_text())
+    assert [r["method"] for r in rows] == list(METHOD_CHOICES)
+    config = load_run_config((), ("controller.gain_factor_k1=3", "protocol.duration_s=2.0"))
+    for row in rows:
+        expect = run_experiment(config, method=row["method"], seed=4).summary()
+        assert {k: v for k, v in row.items() if k != "wall_s"} == {k: v for k, v in expect.items() if k != "wall_s"}
+    assert (folder / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
