@@ -29,6 +29,7 @@ import logging
 import math
 import sys
 import threading
+import time
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -69,14 +70,19 @@ def open_storage(url: str) -> Any:
 
     engine_kwargs: dict[str, Any] = {"connect_args": {"timeout": 30}} if url.startswith("sqlite") else {
         "pool_pre_ping": True}
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)  # the heartbeat's
-            return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs, heartbeat_interval=HEARTBEAT_S,
-                                              grace_period=GRACE_S)
-    except Exception as exc:  # sqlalchemy's and the drivers' errors: one message that names the URL
-        raise ConfigError(f"cannot open the optuna storage {describe_url(url)}: {type(exc).__name__}: "
-                          f"{str(exc).splitlines()[0] if str(exc) else exc!r}") from exc
+    for attempt in range(3):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)  # the heartbeat's
+                return optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs, heartbeat_interval=HEARTBEAT_S,
+                                                  grace_period=GRACE_S)
+        except Exception as exc:  # sqlalchemy's and the drivers' errors: one message that names the URL
+            if "already exists" in str(exc) and attempt < 2:  # another driver made the tables just now
+                time.sleep(0.5)
+                continue
+            raise ConfigError(f"cannot open the optuna storage {describe_url(url)}: {type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0] if str(exc) else exc!r}") from exc
+    raise AssertionError("unreachable")
 
 
 def make_sampler(name: str, seed: int, *, x0: dict[str, Any] | None = None) -> Any:

@@ -408,6 +408,7 @@ _TINY = ["--seeds", "0", "--duration", "4", "--workers", "1", "--set", "trajecto
          "protocol.transient_end_s=3", "--param", "controller.stsmc.k1=1:4:log", "--param", "arm.backlash_rad=0:0.5"]
 
 
+@pytest.mark.slow
 def test_an_interrupted_search_resumes_from_its_storage(tmp_path: Path):
     """Ctrl-C after N finished trials; a rerun of the same command goes on from trial N: the finished trials
     are kept as they were, the count goes on, and the best trial is the best of all (so never worse)."""
@@ -417,17 +418,19 @@ def test_an_interrupted_search_resumes_from_its_storage(tmp_path: Path):
 
     import optuna
     import psutil
+    import sqlalchemy
 
     out = tmp_path / "cal"
     cmd = [sys.executable, "-m", "common.cli", "calibrate", "--trials", "5", "--out", str(out), *_TINY]
     url = f"sqlite:///{out / 'optuna.db'}"
 
-    def complete() -> list:
+    def complete() -> list:  # read only: the driver makes the tables (a second maker would race it)
         if not (out / "optuna.db").exists():
             return []
         try:
-            study = optuna.load_study(study_name="calibrate", storage=url)
-        except KeyError:  # not created yet
+            storage = optuna.storages.RDBStorage(url, skip_table_creation=True)
+            study = optuna.load_study(study_name="calibrate", storage=storage)
+        except (KeyError, sqlalchemy.exc.OperationalError):  # tables or study not made yet
             return []
         return [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
 

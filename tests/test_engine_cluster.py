@@ -125,6 +125,7 @@ def test_a_study_on_a_lab_cluster_equals_the_in_process_runs(lab, tmp_path, caps
     print(f"\nstudy of 3 runs on the lab cluster: {wall:.1f} s", file=sys.stderr)
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_study_loses_no_run_and_counts_none_twice(lab, tmp_path):
     from distributed import Client
 
