@@ -229,6 +229,7 @@ def run_trials(study: Any, objective: Callable[[Any], float], *, total: int, par
     here once every thread has ended. Another exception of an objective stops the search and is raised."""
     stop = stop or threading.Event()
     lock = threading.Lock()
+    asking = threading.Lock()
     in_flight = [0]
     errors: list[BaseException] = []
 
@@ -254,7 +255,7 @@ def run_trials(study: Any, objective: Callable[[Any], float], *, total: int, par
                 stop.wait(_RETRY_S)
                 continue
             try:
-                study.optimize(objective, n_trials=1, callbacks=[callback])
+                one_trial()
             except BaseException as exc:  # the objective's (Interrupted included): end every thread
                 with lock:
                     errors.append(exc)
@@ -262,6 +263,26 @@ def run_trials(study: Any, objective: Callable[[Any], float], *, total: int, par
             finally:
                 with lock:
                     in_flight[0] -= 1
+
+    def one_trial() -> None:
+        # one ask at a time in this process: SQLite has no row locks, and two threads popping the same
+        # enqueued trial would both run it (the second tell then fails)
+        asking.acquire()
+        held = [True]
+
+        def release() -> None:
+            if held[0]:
+                held[0] = False
+                asking.release()
+
+        def run(trial: Any) -> float:
+            release()
+            return objective(trial)
+
+        try:
+            study.optimize(run, n_trials=1, callbacks=[callback])
+        finally:
+            release()
 
     threads = [threading.Thread(target=work, name=f"trial-{i}", daemon=True) for i in range(max(1, parallel))]
     for t in threads:
