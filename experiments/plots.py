@@ -13,6 +13,18 @@ import numpy as np  # noqa: E402
 from core.run.trace import Trace  # noqa: E402
 
 
+def save_figure(fig, path: str | Path, *, title: str = "", dpi: int = 100) -> Path:
+    """Title, tight layout, write ``path`` (its folder made), close the figure; returns the path."""
+    path = Path(path)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def plot_run(trace: Trace, path: str | Path, *, title: str | None = None) -> Path:
     """XY path against the reference (left) and x / y tracking errors over time with the phases marked."""
     path = Path(path)

@@ -308,12 +308,11 @@ def run_trials(study: Any, objective: Callable[[Any], float], *, total: int, par
 def plot_search(study: Any, path: Path, *, title: str, value_label: str) -> Path:
     """``search.png``: the objective of every finished trial (failed ones marked at the top) with the best so
     far, and Optuna's parameter importances (when there are enough finished trials to compute them)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
     import optuna
+
+    from experiments.plots import save_figure
 
     trials = finished(study)
     numbers = np.array([t.number for t in trials], dtype=float)
@@ -351,12 +350,7 @@ def plot_search(study: Any, path: Path, *, title: str, value_label: str) -> Path
     else:
         bx.text(0.5, 0.5, "too few finished trials\nfor importances", ha="center", va="center")
         bx.set_axis_off()
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, title=title)
 
 
 __all__ = ["SAMPLERS", "default_storage_url", "describe_url", "open_storage", "make_sampler", "check_settings",

@@ -166,11 +166,10 @@ def trial_table(trials: list[tuple[PredictorParams, float]]) -> tuple[list[str],
 
 def plot_trials(report: TuneReport, path: Path, title: str) -> Path:
     """One panel per tuned parameter: the tuning-part error of every trial against its value (log x)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import NullFormatter
+
+    from experiments.plots import save_figure  # sets the Agg backend
 
     names, values, errors = trial_table(report.result.trials)
     best = int(np.argmin(errors))
@@ -200,12 +199,7 @@ def plot_trials(report: TuneReport, path: Path, title: str) -> Path:
         top = max(min(float(finite.max()), 3.0 * max(no_pred, low)), no_pred, 1.1 * low)
         axes[0, 0].set_ylim(0.9 * low, 1.05 * top)
     axes[0, 0].legend(fontsize=7, loc="best")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, title=title)
 
 
 def write_trials_csv(trials: list[tuple[PredictorParams, float]], path: Path) -> Path:
