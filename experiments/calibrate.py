@@ -556,8 +556,8 @@ def search(
     if study is None:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         study = optuna.create_study(direction="minimize", sampler=make_sampler(sampler, rng_seed, x0=_x0(space, base)))
-    if not study.trials:
-        study.enqueue_trial(base, user_attrs={"stage": "base"})
+    if not study.trials:  # (two drivers starting a study at once: the same params are queued once)
+        study.enqueue_trial(base, user_attrs={"stage": "base"}, skip_if_exists=True)
     figure = OBJECTIVE_FIGURES[objective]
 
     def run(ot: Any) -> float:

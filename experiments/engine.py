@@ -124,8 +124,9 @@ class Engine:
         if not todo:
             return
         start = time.perf_counter()
+        # one per worker; another may take it if its worker goes (a restarted worker has a new address)
         futures = [self.client.submit(fn, key=f"warm-up-{uuid.uuid4().hex[:8]}", workers=[w],
-                                      allow_other_workers=False, pure=False) for w in todo]
+                                      allow_other_workers=True, pure=False) for w in todo]
         results = self.wait(futures)
         lost = [r.error for r in results if isinstance(r, TaskLost)]
         if lost:
@@ -171,13 +172,11 @@ class Engine:
                 self.client.cancel([f for f in futures if f.key in pending])
 
     def _result(self, fut: Any) -> Any:
-        from distributed import TimeoutError as DaskTimeout
-
         if fut.status == "finished":
             return fut.result()
         try:
-            exc = fut.exception()
-        except DaskTimeout as err:  # pragma: no cover - exception() on a settled future does not wait
+            exc = fut.exception()  # a settled future: does not wait
+        except Exception as err:  # a cancelled future raises its CancelledError here
             exc = err
         return TaskLost(f"{type(exc).__name__}: {exc}" if exc is not None else f"task {fut.status}")
 

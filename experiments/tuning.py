@@ -224,8 +224,8 @@ def tune(
     if study is None:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         study = optuna.create_study(direction="minimize", sampler=make_sampler(sampler, seed, x0=base))
-    if not study.trials:
-        study.enqueue_trial(base, user_attrs={"stage": "start"})
+    if not study.trials:  # (two drivers starting a study at once: the same params are queued once)
+        study.enqueue_trial(base, user_attrs={"stage": "start"}, skip_if_exists=True)
     with contextlib.ExitStack() as stack:
         if engine is None:
             engine = stack.enter_context(open_engine(quiet=True))
