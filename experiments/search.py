@@ -324,6 +324,10 @@ def plot_search(study: Any, path: Path, *, title: str, value_label: str) -> Path
         best = np.minimum.accumulate(np.where(ok, values, np.inf))
         shown = np.isfinite(best)
         ax.step(numbers[shown], best[shown], where="post", color="tab:red", label="best so far")
+        first = [i for i, t in enumerate(trials) if t.user_attrs.get("stage") in ("base", "start") and ok[i]]
+        if first:  # the starting config (trial 0 of a calibration or a tuning)
+            ax.scatter(numbers[first], values[first], s=80, marker="*", color="black", zorder=3,
+                       label=trials[first[0]].user_attrs["stage"])
         top = float(values[ok].max())
         if (~ok).any():
             ax.scatter(numbers[~ok], np.full((~ok).sum(), top), marker="x", color="black", label="failed runs (inf)")
