@@ -71,7 +71,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
-from experiments.engine import Engine, TaskLost, add_engine_arguments, warm_closed_loop
+from experiments.engine import Engine, Interrupted, TaskLost, add_engine_arguments, warm_closed_loop
 from experiments.search import (
     STORAGE_FILE,
     add_search_arguments,
@@ -406,7 +406,8 @@ class ModelPerArm:
     """
 
     def __init__(self, config_paths: Sequence[str], base_overrides: Sequence[str], folder: Path,
-                 params: IdentificationParams | None = None, engine: Engine | None = None) -> None:
+                 params: IdentificationParams | None = None, engine: Engine | None = None,
+                 stop: threading.Event | None = None) -> None:
         from experiments.identification import IdentificationParams
 
         self.config_paths = tuple(config_paths)
@@ -414,6 +415,7 @@ class ModelPerArm:
         self.folder = Path(folder)
         self.params = params or IdentificationParams()  # the default excitation: the shipped model's
         self.engine = engine
+        self.stop = stop
         self._paths: dict[str, Path] = {}
         self._lock = threading.Lock()
 
@@ -438,8 +440,8 @@ class ModelPerArm:
                     if self.engine is None:
                         model = identify_task(arm, self.params)
                     else:
-                        (model,) = self.engine.wait([self.engine.submit(identify_task, arm, self.params,
-                                                                        name="identify")])
+                        task = self.engine.submit(identify_task, arm, self.params, name="identify")
+                        (model,) = self.engine.wait([task], stop=self.stop)
                         if isinstance(model, TaskLost):
                             raise RuntimeError(f"the identification's worker was lost: {model.error}")
                     self.folder.mkdir(parents=True, exist_ok=True)
@@ -502,6 +504,8 @@ def evaluate(trial: Trial, evaluator: Any, seeds: Sequence[int], paper: dict[tup
     if evaluator.models is not None:
         try:
             trial.model_path = str(evaluator.models.model_path(trial.overrides))
+        except Interrupted:  # Ctrl-C while the model is identified: the trial is not finished
+            raise
         except Exception as exc:  # an arm the identification refuses is a bad trial, not a crash of the search
             trial.runs = [failed_run(trial.index, g, s, f"identification: {type(exc).__name__}: {exc}")
                           for g in GAINS for s in seeds]
@@ -803,7 +807,8 @@ def calibrate(args: argparse.Namespace) -> int:
             "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         }, indent=1))
         engine.warm(warm_closed_loop)
-        models = ModelPerArm(args.config, base_overrides, out / "models", engine=engine) if args.identify else None
+        models = ModelPerArm(args.config, base_overrides, out / "models", engine=engine,
+                             stop=stop) if args.identify else None
         evaluator = Evaluator(engine, args.config, base_overrides, models, stop)
         parallel = parallel_trials(args.parallel_trials, engine, len(GAINS) * len(seeds))
         figure = OBJECTIVE_FIGURES[args.objective]
