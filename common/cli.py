@@ -46,6 +46,9 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "tune": ("experiments.tune_cli", "tune", "tune the learned predictor offline on a recording (paper Sec. IV)"),
     "calibrate": ("experiments.calibrate", "calibrate",
                   "calibrate the simulated arm and baseline gains against the paper's baseline row (Table I)"),
+    "ideal-loop": ("experiments.ideal_loop", "ideal_loop",
+                   "the paper's law on an idealised delayed arm: which medium and high errors a loop whose low gain "
+                   "lags as the paper's can give"),
 }
 
 

@@ -381,19 +381,22 @@ def run_task(payload: RunPayload) -> dict[str, Any]:
         result = run_experiment(p.config, method="baseline", gain=p.gain, seed=p.seed, model=p.model)
     except Exception as exc:  # a setting that makes the loop diverge is a bad trial, not a crash of the search
         return failed_run(p.trial, p.gain, p.seed, f"{type(exc).__name__}: {exc}")
-    from core.run.metrics import path_character
+    from core.run.metrics import circle_decomposition, path_character
 
     tracking = result.metrics.tracking_rms_mm
     character = path_character(result.trace, p.config.protocol.transient_end_s)
+    split = circle_decomposition(result.trace, p.config.protocol.transient_end_s)
     return {"trial": p.trial, "gain": p.gain, "seed": p.seed, "transient": tracking["transient"],
             "stable": tracking["stable"], "roundness_cv": character.roundness_cv, "lag_deg": character.lag_deg,
+            "lag_mm": split.lag_mm, "oscillation_mm": split.oscillation_mm, "oscillation_hz": split.oscillation_hz,
             "wall_s": result.wall_s, "error": ""}
 
 
 def failed_run(trial: int, gain: str, seed: int, error: str) -> dict[str, Any]:
     """The runs.csv row of a run that did not finish (its cells fail, so the trial scores infinity)."""
     return {"trial": trial, "gain": gain, "seed": seed, "transient": None, "stable": None, "roundness_cv": None,
-            "lag_deg": None, "wall_s": math.nan, "error": error}
+            "lag_deg": None, "lag_mm": None, "oscillation_mm": None, "oscillation_hz": None, "wall_s": math.nan,
+            "error": error}
 
 
 @dataclass
@@ -695,11 +698,13 @@ def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]
 def write_runs_csv(path: Path, trials: Sequence[Trial]) -> None:
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["trial", "gain", "seed", "transient_mm", "stable_mm", "roundness_cv", "lag_deg", "wall_s", "error"])
+        w.writerow(["trial", "gain", "seed", "transient_mm", "stable_mm", "roundness_cv", "lag_deg", "lag_mm",
+                    "oscillation_mm", "oscillation_hz", "wall_s", "error"])
         for t in trials:
             for r in t.runs:
                 w.writerow([r["trial"], r["gain"], r["seed"], r["transient"], r["stable"], r.get("roundness_cv"),
-                            r.get("lag_deg"), r["wall_s"], r["error"]])
+                            r.get("lag_deg"), r.get("lag_mm"), r.get("oscillation_mm"), r.get("oscillation_hz"),
+                            r["wall_s"], r["error"]])
 
 
 def toml_snippet(space: Sequence[Param], trial: Trial) -> str:

@@ -91,3 +91,55 @@ def path_character(trace: Trace, transient_end_s: float) -> PathCharacter:
     lag = np.angle((p[:, 0] + 1j * p[:, 1]) / (r[:, 0] + 1j * r[:, 1]))
     return PathCharacter(float(np.std(radius) / np.mean(radius)), float(np.degrees(np.mean(lag))),
                          float(np.mean(radius) * 1e3))
+
+
+@dataclass(frozen=True)
+class CircleDecomposition:
+    """The stable phase's XY error split into a lag (a round circle behind the reference) and an oscillation
+    about that circle; see :func:`decompose_circle`. Errors in mm, ``oscillation_hz`` the dominant frequency
+    of the oscillation part (NaN when there is none)."""
+
+    total_mm: float
+    lag_mm: float
+    oscillation_mm: float
+    lag_deg: float
+    radius_ratio: float
+    oscillation_hz: float
+
+
+def decompose_circle(pose_xy: np.ndarray, reference_xy: np.ndarray, centre_xy: np.ndarray,
+                     dt_s: float) -> CircleDecomposition:
+    """Least-squares lagging circle of a circular run, with p_k, q_k the tip and the reference relative to the
+    centre as complex numbers::
+
+        rho = sum conj(q_k) p_k / sum |q_k|^2          (|rho| the radius ratio, arg rho the lag, < 0 behind)
+        lag_mm = RMS |(rho - 1) q_k|,  oscillation_mm = RMS |p_k - rho q_k|,  total_mm = RMS |p_k - q_k|
+
+    The residual p - rho q is orthogonal to q (least squares), so total^2 = lag^2 + oscillation^2 exactly. The
+    paper's account of its gains reads off these two parts: at low gain the error is lag (a round path behind
+    the reference), at high gain an oscillation about the circle. Rows with a non-finite value are left out.
+    """
+    p = np.asarray(pose_xy, dtype=float) - np.asarray(centre_xy, dtype=float)
+    q = np.asarray(reference_xy, dtype=float) - np.asarray(centre_xy, dtype=float)
+    ok = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1)
+    p = p[ok, 0] + 1j * p[ok, 1]
+    q = q[ok, 0] + 1j * q[ok, 1]
+    nan = float("nan")
+    if len(q) < 2 or not np.any(q != 0):
+        return CircleDecomposition(nan, nan, nan, nan, nan, nan)
+    rho = complex(np.vdot(q, p) / np.vdot(q, q).real)
+    residual = p - rho * q
+    lag_mm = float(np.sqrt(np.mean(np.abs((rho - 1.0) * q) ** 2)) * 1e3)
+    oscillation_mm = float(np.sqrt(np.mean(np.abs(residual) ** 2)) * 1e3)
+    total_mm = float(np.sqrt(np.mean(np.abs(p - q) ** 2)) * 1e3)
+    spectrum = np.abs(np.fft.fft(residual - residual.mean()))
+    freqs = np.abs(np.fft.fftfreq(len(residual), dt_s))
+    hz = float(freqs[int(np.argmax(spectrum))]) if spectrum.max() > 0 else nan
+    return CircleDecomposition(total_mm, lag_mm, oscillation_mm, float(np.degrees(np.angle(rho))), abs(rho), hz)
+
+
+def circle_decomposition(trace: Trace, transient_end_s: float) -> CircleDecomposition:
+    """:func:`decompose_circle` of a spiral-then-circle run's stable phase (centre: ``reference[0]``)."""
+    stable = phase_masks(trace.t_s, transient_end_s)["stable"]
+    dt_s = float(np.median(np.diff(trace.t_s))) if len(trace.t_s) > 1 else 1.0
+    return decompose_circle(trace.pose[stable, :2], trace.reference[stable, :2], trace.reference[0, :2], dt_s)
