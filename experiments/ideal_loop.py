@@ -93,7 +93,6 @@ class IdealLoop:
         if self.mode_hz > 0 and self.mode_hz >= 0.5 / self.dt_s:
             raise ConfigError(f"ideal loop: mode_hz {self.mode_hz:g} is above the tick's Nyquist frequency")
 
-
     def decomposition(self, k1: float, seed: int) -> CircleDecomposition:
         """The stable phase's lag / oscillation split of one run with gain k1."""
         return stable_decomposition(self, *run_loop(self, k1, seed))
