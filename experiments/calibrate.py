@@ -55,7 +55,8 @@ an arm that latches off the circle - can otherwise buy a good mean).
 
 Outputs in ``--out`` (rewritten from the study after every trial, so they hold every driver's trials):
 ``trials.csv`` (one row per finished trial: parameters, the six cell values (mean or median) and standard
-deviations over the seeds, score, max |ln| ratio, worst cell), ``runs.csv`` (one row per run), ``best.json``
+deviations over the seeds, score, max |ln| ratio, worst cell), ``runs.csv`` (one row per run: its errors, the
+stable path's roundness and lag, its lag / oscillation split, :func:`core.run.metrics.decompose_circle`), ``best.json``
 (the best trial under the objective, with its ``--set`` lines and a TOML snippet), ``search.png`` (the
 objective over trials, the parameter importances), ``search.json`` (the settings of the search) and
 ``optuna.db`` (the study, unless ``--storage``; browse it with optuna-dashboard, ``docs/scale.md``).

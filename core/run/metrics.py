@@ -118,6 +118,8 @@ def decompose_circle(pose_xy: np.ndarray, reference_xy: np.ndarray, centre_xy: n
     The residual p - rho q is orthogonal to q (least squares), so total^2 = lag^2 + oscillation^2 exactly. The
     paper's account of its gains reads off these two parts: at low gain the error is lag (a round path behind
     the reference), at high gain an oscillation about the circle. Rows with a non-finite value are left out.
+    ``oscillation_hz`` is the residual's spectral peak: where the oscillation part is small it is a harmonic of
+    the circle's own frequency (the path's shape, e.g. 3x for a rounded triangle), not an oscillation.
     """
     p = np.asarray(pose_xy, dtype=float) - np.asarray(centre_xy, dtype=float)
     q = np.asarray(reference_xy, dtype=float) - np.asarray(centre_xy, dtype=float)
