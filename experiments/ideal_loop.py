@@ -274,8 +274,9 @@ def plot_bound(rows: list[dict], paper: dict[str, float], path: Path) -> None:
     ax.set_ylabel("high gain (3x k1): stable XY RMS error (mm)")
     ax.set_title(f"k1 fitted so that 1x lags {paper['low']:.1f} mm (the paper's low gain)", fontsize=10)
     top = max([paper["high"] * 1.15] + [r["3x_delay_total_mm"] for r in ok if math.isfinite(r["3x_delay_total_mm"])])
-    ax.set_xlim(0, max(paper["medium"] * 1.4, top * 0.6))
-    ax.set_ylim(0, top)
+    medium = [r[k] for r in ok for k in ("2x_delay_total_mm", "2x_delay1_total_mm") if math.isfinite(r[k])]
+    ax.set_xlim(0, max([paper["medium"] * 1.4] + [1.1 * m for m in medium]))
+    ax.set_ylim(0, 1.05 * top)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
