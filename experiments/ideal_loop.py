@@ -38,12 +38,13 @@ import argparse
 import csv
 import math
 import sys
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.config import check_count, check_positive
 from common.errors import ConfigError
 from core.control.stsmc import DISCRETISATIONS, STSMCParams, SuperTwisting
 from core.control.trajectories import TrajectoryParams, make_trajectory
@@ -74,23 +75,17 @@ class IdealLoop:
     trajectory: TrajectoryParams = TrajectoryParams(spiral_law="constant_speed")
 
     def __post_init__(self) -> None:
-        for name in ("gamma_per_s", "input_ratio", "k2", "integral_limit", "dt_s", "duration_s", "transient_end_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and value > 0 and math.isfinite(value)):
-                raise ConfigError(f"ideal loop: {name} must be positive and finite, got {value!r}")
-        for name in ("mode_hz", "damping_ratio", "play_m", "noise_m"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and value >= 0 and math.isfinite(value)):
-                raise ConfigError(f"ideal loop: {name} must be >= 0 and finite, got {value!r}")
-        if isinstance(self.delay_ticks, bool) or not (isinstance(self.delay_ticks, int) and self.delay_ticks >= 1):
-            raise ConfigError(f"ideal loop: delay_ticks must be an integer >= 1, got {self.delay_ticks!r}")
+        check_positive("ideal_loop", self, ("gamma_per_s", "input_ratio", "k2", "integral_limit", "dt_s", "duration_s",
+                                            "transient_end_s"))
+        check_positive("ideal_loop", self, ("mode_hz", "damping_ratio", "play_m", "noise_m"), allow_zero=True)
+        check_count("ideal_loop", self, ("delay_ticks",))
         if self.discretisation not in DISCRETISATIONS:
             raise ConfigError(f"ideal loop: discretisation {self.discretisation!r} unknown; valid: "
                               f"{', '.join(DISCRETISATIONS)}")
         if self.gamma_per_s * self.dt_s >= 2.0:
             raise ConfigError(f"ideal loop: gamma_per_s x dt_s = {self.gamma_per_s * self.dt_s:g} >= 2 makes the "
                               "estimator's Euler step unstable")
-        if self.mode_hz > 0 and self.mode_hz >= 0.5 / self.dt_s:
+        if self.mode_hz >= 0.5 / self.dt_s:
             raise ConfigError(f"ideal loop: mode_hz {self.mode_hz:g} is above the tick's Nyquist frequency")
 
     def decomposition(self, k1: float, seed: int) -> CircleDecomposition:
@@ -179,16 +174,16 @@ def mode_step(mode_hz: float, damping_ratio: float, dt_s: float) -> tuple[np.nda
 
 def stable_decomposition(loop: IdealLoop, poses: np.ndarray, refs: np.ndarray) -> CircleDecomposition:
     """The stable phase's lag / oscillation split of one run (centre: the spiral's start, the origin)."""
-    t = np.arange(len(poses)) * loop.dt_s
-    stable = t >= loop.transient_end_s - 1e-9
-    return decompose_circle(poses[stable], refs[stable], np.zeros(2), loop.dt_s)
+    stable = np.arange(len(poses)) * loop.dt_s >= loop.transient_end_s - 1e-9
+    p, q = poses[stable], refs[stable]
+    return decompose_circle(p[:, 0] + 1j * p[:, 1], q[:, 0] + 1j * q[:, 1], loop.dt_s)
 
 
 def mean_decomposition(loop: IdealLoop | ArmLoop, k1: float, seeds: tuple[int, ...]) -> CircleDecomposition:
     """Seed means of the stable-phase split (a run that blows up gives NaN and so a NaN mean)."""
     rows = [loop.decomposition(k1, s) for s in seeds]
     return CircleDecomposition(*(float(np.mean([getattr(r, f) for r in rows]))
-                                 for f in CircleDecomposition.__dataclass_fields__))
+                                 for f in (fl.name for fl in fields(CircleDecomposition))))
 
 
 def fit_k1(loop: IdealLoop | ArmLoop, target_mm: float, seeds: tuple[int, ...], *, grid: int = 16,

@@ -77,19 +77,24 @@ class PathCharacter:
     radius_mm: float
 
 
-def path_character(trace: Trace, transient_end_s: float) -> PathCharacter:
-    """The stable phase's :class:`PathCharacter` (a spiral-then-circle run; NaN rows are left out)."""
+def _stable_circle_points(trace: Trace, transient_end_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The stable phase's tip p_k and reference q_k relative to the circle's centre (the spiral starts there:
+    ``reference[0]``), XY as complex numbers; rows with a non-finite value or q_k = 0 are left out."""
     centre = trace.reference[0, :2]
     stable = phase_masks(trace.t_s, transient_end_s)["stable"]
     p = trace.pose[stable, :2] - centre
     r = trace.reference[stable, :2] - centre
     ok = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(r), axis=1) & (np.hypot(r[:, 0], r[:, 1]) > 0)
-    if not ok.any():
+    return p[ok, 0] + 1j * p[ok, 1], r[ok, 0] + 1j * r[ok, 1]
+
+
+def path_character(trace: Trace, transient_end_s: float) -> PathCharacter:
+    """The stable phase's :class:`PathCharacter` (a spiral-then-circle run; NaN rows are left out)."""
+    p, q = _stable_circle_points(trace, transient_end_s)
+    if not len(p):
         return PathCharacter(float("nan"), float("nan"), float("nan"))
-    p, r = p[ok], r[ok]
-    radius = np.hypot(p[:, 0], p[:, 1])
-    lag = np.angle((p[:, 0] + 1j * p[:, 1]) / (r[:, 0] + 1j * r[:, 1]))
-    return PathCharacter(float(np.std(radius) / np.mean(radius)), float(np.degrees(np.mean(lag))),
+    radius = np.abs(p)
+    return PathCharacter(float(np.std(radius) / np.mean(radius)), float(np.degrees(np.mean(np.angle(p / q)))),
                          float(np.mean(radius) * 1e3))
 
 
@@ -107,10 +112,9 @@ class CircleDecomposition:
     oscillation_hz: float
 
 
-def decompose_circle(pose_xy: np.ndarray, reference_xy: np.ndarray, centre_xy: np.ndarray,
-                     dt_s: float) -> CircleDecomposition:
-    """Least-squares lagging circle of a circular run, with p_k, q_k the tip and the reference relative to the
-    centre as complex numbers::
+def decompose_circle(p: np.ndarray, q: np.ndarray, dt_s: float) -> CircleDecomposition:
+    """Least-squares lagging circle of a circular run, with p_k, q_k (complex arrays) the tip and the reference
+    relative to the circle's centre, XY as complex numbers::
 
         rho = sum conj(q_k) p_k / sum |q_k|^2          (|rho| the radius ratio, arg rho the lag, < 0 behind)
         lag_mm = RMS |(rho - 1) q_k|,  oscillation_mm = RMS |p_k - rho q_k|,  total_mm = RMS |p_k - q_k|
@@ -121,11 +125,8 @@ def decompose_circle(pose_xy: np.ndarray, reference_xy: np.ndarray, centre_xy: n
     ``oscillation_hz`` is the residual's spectral peak: where the oscillation part is small it is a harmonic of
     the circle's own frequency (the path's shape, e.g. 3x for a rounded triangle), not an oscillation.
     """
-    p = np.asarray(pose_xy, dtype=float) - np.asarray(centre_xy, dtype=float)
-    q = np.asarray(reference_xy, dtype=float) - np.asarray(centre_xy, dtype=float)
-    ok = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1)
-    p = p[ok, 0] + 1j * p[ok, 1]
-    q = q[ok, 0] + 1j * q[ok, 1]
+    ok = np.isfinite(p) & np.isfinite(q)
+    p, q = p[ok], q[ok]
     nan = float("nan")
     if len(q) < 2 or not np.any(q != 0):
         return CircleDecomposition(nan, nan, nan, nan, nan, nan)
@@ -141,7 +142,6 @@ def decompose_circle(pose_xy: np.ndarray, reference_xy: np.ndarray, centre_xy: n
 
 
 def circle_decomposition(trace: Trace, transient_end_s: float) -> CircleDecomposition:
-    """:func:`decompose_circle` of a spiral-then-circle run's stable phase (centre: ``reference[0]``)."""
-    stable = phase_masks(trace.t_s, transient_end_s)["stable"]
+    """:func:`decompose_circle` of a spiral-then-circle run's stable phase (the points of :func:`path_character`)."""
     dt_s = float(np.median(np.diff(trace.t_s))) if len(trace.t_s) > 1 else 1.0
-    return decompose_circle(trace.pose[stable, :2], trace.reference[stable, :2], trace.reference[0, :2], dt_s)
+    return decompose_circle(*_stable_circle_points(trace, transient_end_s), dt_s)
