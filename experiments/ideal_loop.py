@@ -14,21 +14,26 @@ convention (the command sent at tick j first changes the pose of tick j + D)::
     v_k   = r_dot_k - v_SMC(e_k)                             (super-twisting, core.control.stsmc; k1 the gain)
     u_k   = u_{k-1} + dt Gamma (v_k - u_{k-1})               (the input estimator on an exact, linear model:
                                                               a first-order lag 1 / Gamma on the rate command)
-    s'(t) = g u_{k+1-D}   on [t_k, t_{k+1})                  (the servos; g = the rate the arm realises per unit
-                                                              the model expects: g < 1, the model over-rates it)
-    y     = play(s)                                          (dead zone of total width ``play_m``, tip metres)
+    s'(t) = g u_{k+1-D}   on [t_k, t_{k+1})                  (the servos' goal; g = the rate the arm realises per
+                                                              unit the model expects: g < 1, the model over-rates it)
+    a_k   = a_{k-1} + (1 - exp(-dt / tau)) (s_k - a_{k-1})   (the servos' position loop, ``servo_tau_s``: a first-
+                                                              order lag, exact for a goal held over the tick; 0: none)
+    y     = play(a)                                          (dead zone of total width ``play_m``, tip metres)
     x     = y, or x'' = w_n^2 (y - x) - 2 zeta w_n x'         (the first bending mode, ``mode_hz`` > 0; stepped
                                                               exactly over a tick with y held at the mean of its
                                                               values at the tick's ends)
 
-With g = 1, no play and no mode this is an integrator behind a D-tick dead time, and an exact model: the
-Smith-predictor setting of the paper, with the delay the only thing between the law and the arm.
+D is the arm's dead time (``arm.dead_time_ticks``: transport + tracker latency) and tau its servo loop, the
+config's lag chain. With g = 1, tau = 0, no play and no mode this is an integrator behind a D-tick dead time, and an
+exact model: the Smith-predictor setting of the paper, with the delay the only thing between the law and the arm.
 
 :func:`bound` then fits, for each estimator lag Gamma and input ratio g, the k1 whose 1x stable-phase error is
-the paper's low-gain cell (the low gain *is* lag), and runs 2x and 3x that k1 with the delay D and with it cut to
-one tick. The stable error is split (:func:`core.run.metrics.decompose_circle`) into its lag and its oscillation
+the paper's low-gain cell (the low gain *is* lag), and runs 2x and 3x that k1 with the dead time D and with it
+cut to one tick (the servo lag stays: it is the servo's, not the delay). The stable error is split
+(:func:`core.run.metrics.decompose_circle`) into its lag and its oscillation
 about the lagging circle. ``--arm`` puts the same question to the simulated arm itself (:class:`ArmLoop`: the
-config's arm, controller and model, with Gamma, k1 and the delay set per run). Findings and the commands:
+config's arm with its lag chain, controller and model, with Gamma and k1 set per run; the cut column
+``ArmParams.lag_cut``). Findings and the commands:
 docs/calibration.md.
 """
 
@@ -69,7 +74,8 @@ class IdealLoop:
 
     gamma_per_s: float = 2.0
     input_ratio: float = 1.0
-    delay_ticks: int = _RUN.arm.delay_ticks
+    delay_ticks: int = _RUN.arm.dead_time_ticks
+    servo_tau_s: float = _RUN.arm.servo_tau_s
     k2: float = _RUN.controller.stsmc.k2[0]
     integral_limit: float = _RUN.controller.stsmc.integral_limit[0]
     discretisation: str = _RUN.controller.stsmc.discretisation
@@ -85,7 +91,8 @@ class IdealLoop:
     def __post_init__(self) -> None:
         check_positive("ideal_loop", self, ("gamma_per_s", "input_ratio", "k2", "integral_limit", "dt_s", "duration_s",
                                             "transient_end_s"))
-        check_positive("ideal_loop", self, ("mode_hz", "damping_ratio", "play_m", "noise_m"), allow_zero=True)
+        check_positive("ideal_loop", self, ("mode_hz", "damping_ratio", "play_m", "noise_m", "servo_tau_s"),
+                       allow_zero=True)
         check_count("ideal_loop", self, ("delay_ticks",))
         if self.discretisation not in DISCRETISATIONS:
             raise ConfigError(f"ideal loop: discretisation {self.discretisation!r} unknown; valid: "
@@ -100,17 +107,29 @@ class IdealLoop:
         """The stable phase's lag / oscillation split of one run with gain k1."""
         return stable_decomposition(self, *run_loop(self, k1, seed))
 
+    def cut(self) -> IdealLoop:
+        """The same loop with its dead time cut to one tick."""
+        return replace(self, delay_ticks=1)
+
 
 @dataclass(frozen=True)
 class ArmLoop:
-    """The same question put to the simulated arm itself (``--arm``): the baseline of ``config`` (its arm, its
-    controller, its model) with the estimator gain ``gamma_per_s``, k1 and ``delay_ticks`` set per run."""
+    """The same question put to the simulated arm itself (``--arm``): the baseline of ``config`` (its arm with its
+    lag chain, its controller, its model) with the estimator gain ``gamma_per_s`` and k1 set per run; ``lag_cut``:
+    the arm's dead time cut to one tick (``ArmParams.lag_cut``)."""
 
     config: Any
     model: Any
     gamma_per_s: float
-    delay_ticks: int
+    lag_cut: bool = False
     input_ratio: None = None  # the arm has its own; the column stays empty
+
+    @property
+    def delay_ticks(self) -> int:
+        return 1 if self.lag_cut else self.config.arm.dead_time_ticks
+
+    def cut(self) -> ArmLoop:
+        return replace(self, lag_cut=True)
 
     def decomposition(self, k1: float, seed: int) -> CircleDecomposition:
         from core.run.closed_loop import run_experiment
@@ -121,9 +140,11 @@ class ArmLoop:
         cfg = with_keys(self.config, {"controller.gain_factor_k1": 1.0, "controller.stsmc.k1": (float(k1),),
                                       "controller.estimator.gamma": (float(self.gamma_per_s),),
                                       "predictor.enabled": False}, by="softsmith ideal-loop --arm")
-        if self.delay_ticks != cfg.arm.delay_ticks:  # the column with the delay cut: beside the configured one
-            cfg = with_keys(cfg, {"arm.delay_ticks": int(self.delay_ticks)}, variant=True,
-                            by="softsmith ideal-loop's column with the delay cut to one tick")
+        if self.lag_cut:  # the column with the dead time cut: beside the configured one
+            cut = cfg.arm.lag_cut()
+            cfg = with_keys(cfg, {"arm.transport_delay_ticks": cut.transport_delay_ticks,
+                                  "arm.tracker_latency_ticks": cut.tracker_latency_ticks}, variant=True,
+                            by="softsmith ideal-loop's column with the dead time cut to one tick")
         try:
             result = run_experiment(cfg, seed=seed, model=self.model)
         except Exception:  # a loop that diverges is a NaN cell, not the end of the table
@@ -146,7 +167,9 @@ def run_loop(loop: IdealLoop, k1: float, seed: int = 0) -> tuple[np.ndarray, np.
     if loop.mode_hz > 0:
         phi, gain = mode_step(loop.mode_hz, loop.damping_ratio, dt)
     state = np.zeros((2, 2))  # per axis (rows): the tip and its rate (the bending mode's state)
-    servo = np.zeros(2)    # the pose the servos ask for
+    servo = np.zeros(2)    # the pose the servos are asked for (the integrated rate command)
+    shaft = np.zeros(2)    # ... where their position loop has got to (a first-order lag servo_tau_s behind)
+    lag = 1.0 - math.exp(-dt / loop.servo_tau_s) if loop.servo_tau_s > 0 else 1.0
     out = np.zeros(2)      # ... after the play
     u = np.zeros(2)
     fifo = [np.zeros(2) for _ in range(loop.delay_ticks - 1)]  # commands sent, not yet acting
@@ -162,8 +185,9 @@ def run_loop(loop: IdealLoop, k1: float, seed: int = 0) -> tuple[np.ndarray, np.
         fifo.append(u)
         acting = fifo.pop(0)  # u_{k+1-D}: drives [t_k, t_{k+1}), so u_j first changes x_{j+D}
         servo = servo + dt * g * acting
+        shaft = shaft + lag * (servo - shaft)
         held = out
-        out = np.clip(out, servo - half_play, servo + half_play)
+        out = np.clip(out, shaft - half_play, shaft + half_play)
         if loop.mode_hz > 0:
             state = state @ phi.T + np.outer(0.5 * (held + out), gain)
         else:
@@ -233,12 +257,12 @@ def bound_row(loop: IdealLoop | ArmLoop, target_mm: float, seeds: tuple[int, ...
     k1 = fit_k1(loop, target_mm, seeds)
     row: dict = {"gamma_per_s": loop.gamma_per_s, "input_ratio": loop.input_ratio, "k1": k1}
     for factor in FACTORS:
-        for label, delay in (("delay", loop.delay_ticks), ("delay1", 1)):
+        for label, variant in (("delay", loop), ("delay1", loop.cut())):
             key = f"{factor:g}x_{label}"
             if k1 is None:
                 row.update({f"{key}_{p}": None for p in ("total_mm", "lag_mm", "oscillation_mm", "oscillation_hz")})
                 continue
-            d = mean_decomposition(replace(loop, delay_ticks=delay), factor * k1, seeds)
+            d = mean_decomposition(variant, factor * k1, seeds)
             row.update({f"{key}_total_mm": d.total_mm, f"{key}_lag_mm": d.lag_mm,
                         f"{key}_oscillation_mm": d.oscillation_mm, f"{key}_oscillation_hz": d.oscillation_hz})
     return row
@@ -362,12 +386,12 @@ def loops_from_args(args: argparse.Namespace) -> list[IdealLoop] | list[ArmLoop]
         from core.run.parts import load_model
 
         model = load_model(cfg)
-        return [ArmLoop(cfg, model, gm, cfg.arm.delay_ticks) for gm in _floats(args.gammas, "gammas")]
+        return [ArmLoop(cfg, model, gm) for gm in _floats(args.gammas, "gammas")]
     st = cfg.controller.stsmc
     ideal_arm = {k: v for k, v in (("mode_hz", args.mode_hz), ("damping_ratio", args.damping_ratio),
                                    ("play_m", None if args.play_mm is None else args.play_mm * 1e-3)) if v is not None}
     base = IdealLoop(k2=st.k2[0], integral_limit=st.integral_limit[0], discretisation=st.discretisation,
-                     delay_ticks=cfg.arm.delay_ticks, **ideal_arm,
+                     delay_ticks=cfg.arm.dead_time_ticks, servo_tau_s=cfg.arm.servo_tau_s, **ideal_arm,
                      noise_m=cfg.arm.tracker_noise_position_m, dt_s=cfg.arm.dt_s,
                      duration_s=cfg.protocol.duration_s, transient_end_s=cfg.protocol.transient_end_s,
                      trajectory=cfg.trajectory)
@@ -390,11 +414,13 @@ def ideal_loop(args: argparse.Namespace) -> int:
     first = loops[0]
     if isinstance(first, ArmLoop):
         st = first.config.controller.stsmc
-        print(f"the simulated arm: delay {first.delay_ticks} ticks, k2 {st.k2[0]:g}, integral limit "
+        print(f"the simulated arm: dead time {first.delay_ticks} ticks, servo loop {first.config.arm.servo_tau_s:g} s, "
+              f"k2 {st.k2[0]:g}, integral limit "
               f"{st.integral_limit[0]:g}, {st.discretisation}, play {first.config.arm.backlash_rad:g} rad "
               f"({first.config.arm.drive_play})", end="", flush=True)
     else:
-        print(f"ideal loop: delay {first.delay_ticks} ticks, k2 {first.k2:g}, integral limit {first.integral_limit:g}, "
+        print(f"ideal loop: dead time {first.delay_ticks} ticks, servo lag {first.servo_tau_s:g} s, k2 {first.k2:g}, "
+              f"integral limit {first.integral_limit:g}, "
               f"{first.discretisation}, mode {first.mode_hz:g} Hz (zeta {first.damping_ratio:g}), play "
               f"{first.play_m * 1e3:g} mm", end="", flush=True)
     print(f"; k1 fitted to the paper's low stable cell {paper['low']:.2f} mm; {len(loops)} loops x seeds "

@@ -32,16 +32,18 @@ from core.plant.arm import Arm, ArmParams
 
 STATE_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 
-#: The overrides under which the shipped model was identified (docs/calibration.md): on the arm without
-#: backlash (with it the first-order fit is poor - held-out R^2 of x 0.39 - and the closed loop diverges),
-#: damping ratio 0.1 and the servos' full turn, integrated by semi-implicit Euler at 20 substeps (the shipped
-#: arm runs Newmark at 4, within the tracker noise of it, tests/core/test_arm_integrators.py; the model stays the one
-#: identified on Euler-20). ``softsmith identify`` with these (and the default excitation)
-#: regenerates ``config/sindyc_model.json`` to the bit; ``softsmith calibrate --identify`` applies them to
-#: each trial's arm.
+#: The overrides under which the shipped model was identified (docs/calibration.md, "The controller's model"):
+#: the arm's mechanics as designed - no play, damping ratio 0.1, the servos' full turn - with the servos at a stiff
+#: position loop (30 ms) and the paper's 0.14 s of dead time only, integrated by semi-implicit Euler at 20
+#: substeps (the shipped arm runs Newmark at 4, within the tracker noise of it, tests/core/test_arm_integrators.py).
+#: The rest of the shipped arm's lag chain (its compliant servo loop, the tracker's latency) is what the
+#: first-order model leaves out. ``softsmith identify`` with these (and the default excitation) regenerates
+#: ``config/sindyc_model.json`` to the bit; ``softsmith calibrate --identify`` applies them to each trial's arm.
 MODEL_RECIPE_OVERRIDES = ("arm.backlash_rad=0", "arm.damping_ratio=0.1", "arm.servo_lower_rad=0",
                           f"arm.servo_upper_rad={2.0 * math.pi!r}", "arm.integrator=semi_implicit_euler",
-                          "arm.substeps=20")
+                          "arm.substeps=20", "arm.servo_tau_s=0.03", "arm.transport_delay_ticks=7",
+                          "arm.tracker_latency_ticks=0", "arm.servo_profile_velocity_rad_per_s=0.0",
+                          "arm.servo_profile_acceleration_rad_per_s2=0.0")
 #: the keys the recipe sets: the identified model does not depend on a run's values of these
 MODEL_RECIPE_KEYS = frozenset(o.split("=", 1)[0] for o in MODEL_RECIPE_OVERRIDES)
 
@@ -118,9 +120,12 @@ def identify_data(
     )
 
 
-def identify_arm(arm_params: ArmParams, params: IdentificationParams, *, provenance: str = "") -> Identification:
+def identify_arm(arm_params: ArmParams, params: IdentificationParams, *, shift_ticks: int,
+                 provenance: str = "") -> Identification:
+    """Excite the simulated arm and identify the model with the commands shifted by ``shift_ticks`` (the delay the
+    lab knows: ``predictor.horizon_ticks``, the paper's 0.14 s)."""
     x, u = excite_arm(arm_params, params)
-    return identify_data(x, u, arm_params.dt_s, arm_params.delay_ticks, params,
+    return identify_data(x, u, arm_params.dt_s, shift_ticks, params,
                          provenance=provenance or excitation_provenance(arm_params, params))
 
 

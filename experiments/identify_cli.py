@@ -156,13 +156,13 @@ def identify(args: argparse.Namespace) -> int:
                               "simulated arm; with --recording they do not apply")
         path = Path(args.recording)
         rec = load_recording(path, robot=args.robot, config=config, allow_truncated=args.allow_truncated)
-        x, u, dt_s, delay_ticks = rec.pose, rec.applied_rad, rec.dt_s, rec.delay_ticks
+        x, u, dt_s, delay_ticks = rec.pose, rec.applied_rad, rec.dt_s, rec.horizon_ticks
         source = f"recording {path}"
         provenance = (f"softsmith identify: recording {path.resolve()} ({x.shape[0]} ticks, {x.shape[0] * dt_s:g} s"
                       f"{', robot ' + args.robot if path.suffix.lower() == '.mcap' else ''})")
     else:
         x, u = excite_arm(config.arm, params)
-        dt_s, delay_ticks = config.arm.dt_s, config.arm.delay_ticks
+        dt_s, delay_ticks = config.arm.dt_s, config.predictor.horizon_ticks
         source = f"simulated arm, {params.duration_s:g} s excitation, seed {params.seed}"
         provenance = excitation_provenance(config.arm, params)
     print(f"softsmith identify: {source}: {x.shape[0]} ticks ({x.shape[0] * dt_s:g} s), dt {dt_s:g} s, "

@@ -5,15 +5,16 @@ pose x_k and ``applied_rad[k]`` the command applied at tick k (u_k, after the se
 timing convention x_k reflects the applied commands up to about u_{k-D}.
 
 - ``.npz``: a :class:`~core.run.trace.Trace` (``softsmith experiment``, or the ``trace.npz`` of
-  ``softsmith up``): ``pose`` and ``applied_rad``; ``dt_s`` and ``delay_ticks`` from its meta, else
-  from ``config.arm``.
+  ``softsmith up``): ``pose`` and ``applied_rad``; ``dt_s`` from its meta, else from ``config.arm``.
 - ``.mcap``: the recorder's file of ``softsmith up``. ``<robot>/tracker/pose`` of tick k gives x_k and
-  ``<robot>/servos/applied`` of tick k gives u_k; ``dt_s`` and ``delay_ticks`` come from ``config.arm``
-  (the bus carries no run metadata). Rows run from the first tick that has both to the last one. A
+  ``<robot>/servos/applied`` of tick k gives u_k; ``dt_s`` comes from ``config.arm`` (the bus carries no run
+  metadata). Rows run from the first tick that has both to the last one. A
   pose missing inside that range is an error (the recording lost data and the pose sequence would
   no longer be evenly sampled); an applied command missing there (a real-time tick the controller
   did not answer) holds the previous one, as the servos hold their last goal, and is logged.
 
+The horizon (the delay the predictor being tuned compensates, and the shift the identification assumes) is
+``config.predictor.horizon_ticks``: a property of what is done with the recording, not of the file.
 The start command (what the predictor's command features are centred on) is the first applied
 command. Every problem - missing or truncated file, missing topics, wrong shapes, NaN/Inf, too few
 ticks - is a :class:`~common.errors.RecordingError` that names the file and what is wrong, so the
@@ -55,8 +56,8 @@ def load_recording(
 ) -> Recording:
     """Read ``path`` (``.npz`` trace or ``.mcap`` bus recording) into a :class:`Recording`.
 
-    ``robot`` picks the namespace in an MCAP file; ``config`` supplies dt and the delay where the file
-    does not carry them; ``min_ticks`` is the least number of ticks the caller can use (at least
+    ``robot`` picks the namespace in an MCAP file; ``config`` supplies the horizon, and dt where the file
+    does not carry it; ``min_ticks`` is the least number of ticks the caller can use (at least
     4 D + 1 always, what :class:`Recording` needs); ``allow_truncated`` reads the complete chunks of an
     MCAP file the recorder never closed. Raises RecordingError (ConfigError for a bad robot name).
     """
@@ -67,17 +68,18 @@ def load_recording(
         raise RecordingError(f"{path} is a folder; give the trace.npz or run.mcap inside it")
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        pose, applied, dt_s, delay_ticks = _from_trace(path, config)
+        pose, applied, dt_s = _from_trace(path, config)
     elif suffix == ".mcap":
-        pose, applied, dt_s, delay_ticks = _from_mcap(path, Topics(robot), config, allow_truncated)
+        pose, applied, dt_s = _from_mcap(path, Topics(robot), config, allow_truncated)
     else:
         raise RecordingError(f"{path}: unknown recording type {suffix or '(no suffix)'!r}; expected a trace "
                              f"(.npz) or a bus recording (.mcap)")
-    _validate(path, pose, applied, dt_s, delay_ticks, min_ticks)
-    return Recording(pose, applied, applied[0].copy(), dt_s, delay_ticks)
+    horizon_ticks = config.predictor.horizon_ticks
+    _validate(path, pose, applied, dt_s, horizon_ticks, min_ticks)
+    return Recording(pose, applied, applied[0].copy(), dt_s, horizon_ticks)
 
 
-def _from_trace(path: Path, config: RunConfig) -> tuple[np.ndarray, np.ndarray, float, int]:
+def _from_trace(path: Path, config: RunConfig) -> tuple[np.ndarray, np.ndarray, float]:
     try:
         trace = Trace.load(path)
     except RecordingError:
@@ -87,17 +89,14 @@ def _from_trace(path: Path, config: RunConfig) -> tuple[np.ndarray, np.ndarray, 
         raise RecordingError(f"{path}: unreadable trace - truncated, or not a softsmith .npz ({exc})") from exc
     meta = trace.meta if isinstance(trace.meta, dict) else {}
     dt_s = meta.get("dt_s", config.arm.dt_s)
-    delay_ticks = meta.get("delay_ticks", config.arm.delay_ticks)
     if isinstance(dt_s, bool) or not isinstance(dt_s, int | float) or not (dt_s > 0 and math.isfinite(dt_s)):
         raise RecordingError(f"{path}: meta dt_s must be a positive number, got {dt_s!r}")
-    if isinstance(delay_ticks, bool) or not isinstance(delay_ticks, int) or delay_ticks < 1:
-        raise RecordingError(f"{path}: meta delay_ticks must be an integer >= 1, got {delay_ticks!r}")
-    return trace.pose, trace.applied_rad, float(dt_s), int(delay_ticks)
+    return trace.pose, trace.applied_rad, float(dt_s)
 
 
 def _from_mcap(
     path: Path, topics: Topics, config: RunConfig, allow_truncated: bool
-) -> tuple[np.ndarray, np.ndarray, float, int]:
+) -> tuple[np.ndarray, np.ndarray, float]:
     from services.recorder.mcap_io import read_mcap  # imported here: only MCAP files need the mcap package
 
     poses: dict[int, np.ndarray] = {}
@@ -147,7 +146,7 @@ def _from_mcap(
         log.warning("%s: %d of %d ticks have no applied command; the previous goal is held", path, held, n)
     if first:
         log.info("%s: rows start at tick %d (the first with a pose and an applied command)", path, first)
-    return pose, u, float(config.arm.dt_s), int(config.arm.delay_ticks)
+    return pose, u, float(config.arm.dt_s)
 
 
 def _why_missing(key: str, codec: msg.DecodeCounter, seen: Counter[str]) -> str:
@@ -163,7 +162,7 @@ def _why_missing(key: str, codec: msg.DecodeCounter, seen: Counter[str]) -> str:
     return f" (the file has: {listing}{' ...' if len(seen) > 8 else ''}{robots})"
 
 
-def _validate(path: Path, pose: np.ndarray, applied: np.ndarray, dt_s: float, delay_ticks: int,
+def _validate(path: Path, pose: np.ndarray, applied: np.ndarray, dt_s: float, horizon_ticks: int,
               min_ticks: int) -> None:
     for name, arr in (("pose", pose), ("applied_rad", applied)):
         if arr.ndim != 2 or arr.shape[1] != 6:
@@ -175,7 +174,7 @@ def _validate(path: Path, pose: np.ndarray, applied: np.ndarray, dt_s: float, de
         if bad.size:
             raise RecordingError(f"{path}: {name} is NaN or Inf at {bad.size} ticks (first: row {bad[0]})")
     n = pose.shape[0]
-    need = max(int(min_ticks), 4 * delay_ticks + 1)
+    need = max(int(min_ticks), 4 * horizon_ticks + 1)
     if n < need:
         raise RecordingError(f"{path}: recording too short: {n} ticks ({n * dt_s:.2f} s), need at least {need} "
                              f"({need * dt_s:.2f} s)")

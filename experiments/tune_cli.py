@@ -85,12 +85,12 @@ def split_recording(rec: Recording, holdout: float, warmup_ticks: int) -> tuple[
     if warmup_ticks < 0:
         raise ConfigError(f"the warm-up must be >= 0 ticks, got {warmup_ticks}")
     first, held_out = rec.split(1.0 - holdout)
-    need = warmup_ticks + rec.delay_ticks + MIN_SCORED_TICKS
+    need = warmup_ticks + rec.horizon_ticks + MIN_SCORED_TICKS
     for name, part in (("tuning part", first), ("held-out part", held_out)):
         if part.pose.shape[0] < need:
             raise ConfigError(
                 f"the {name} has {part.pose.shape[0]} ticks; with a {warmup_ticks}-tick warm-up and D = "
-                f"{rec.delay_ticks} it needs at least {need}: use a longer recording, a shorter --warmup or "
+                f"{rec.horizon_ticks} it needs at least {need}: use a longer recording, a shorter --warmup or "
                 f"another --holdout")
     return first, held_out
 
@@ -303,7 +303,7 @@ def tune(args: argparse.Namespace) -> int:
     header = [
         f"softsmith tune: predictor settings for method {method}, tuned offline (paper Sec. IV, first stage)",
         f"recording: {path.resolve()} (sha256 {_sha256(path)[:16]}, {n} ticks = {n * rec.dt_s:g} s, "
-        f"dt {rec.dt_s:g} s, delay {rec.delay_ticks} ticks)",
+        f"dt {rec.dt_s:g} s, delay {rec.horizon_ticks} ticks)",
         f"tuned on ticks 0..{report.first_ticks - 1}, evaluated on ticks {report.first_ticks}..{n - 1}; "
         f"{args.trials} trials, seed {args.seed}, warm-up {warmup_ticks} ticks, budget "
         f"{'searched' if args.tune_budget else f'fixed at {report.result.best.krlst.budget}'}",

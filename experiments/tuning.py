@@ -35,23 +35,22 @@ class Recording:
     applied_rad: np.ndarray
     u_init_rad: np.ndarray
     dt_s: float
-    delay_ticks: int
+    horizon_ticks: int  # the predictor's (config.predictor.horizon_ticks): the target is x_{k+H} - x_k
 
     def __post_init__(self) -> None:
         if self.pose.ndim != 2 or self.pose.shape[1] != 6 or self.applied_rad.shape != self.pose.shape:
             raise RecordingError(f"recording needs poses and commands of shape (N, 6), got {self.pose.shape} "
                                  f"and {self.applied_rad.shape}")
-        if self.pose.shape[0] <= 4 * self.delay_ticks:
+        if self.pose.shape[0] <= 4 * self.horizon_ticks:
             raise RecordingError(f"recording too short: {self.pose.shape[0]} ticks")
         if not (np.isfinite(self.pose).all() and np.isfinite(self.applied_rad).all()):
             raise RecordingError("recording contains NaN or Inf")
 
     @classmethod
-    def from_trace(cls, trace: Trace, u_init_rad: np.ndarray | None = None) -> Recording:
-        meta = trace.meta
+    def from_trace(cls, trace: Trace, horizon_ticks: int, u_init_rad: np.ndarray | None = None) -> Recording:
         u0 = trace.applied_rad[0] if u_init_rad is None else u_init_rad
-        return cls(trace.pose, trace.applied_rad, np.asarray(u0, float), float(meta.get("dt_s", 0.02)),
-                   int(meta.get("delay_ticks", 7)))
+        return cls(trace.pose, trace.applied_rad, np.asarray(u0, float), float(trace.meta.get("dt_s", 0.02)),
+                   int(horizon_ticks))
 
     def split(self, fraction: float) -> tuple[Recording, Recording]:
         n = int(round(self.pose.shape[0] * fraction))
@@ -63,7 +62,10 @@ class Recording:
 def prequential_xy_rms_mm(rec: Recording, params: PredictorParams, config: RunConfig, *,
                           warmup_ticks: int = 250) -> tuple[float, float]:
     """(modelling XY RMS, No-Pred XY RMS) in mm after ``warmup_ticks``, replaying ``rec`` online."""
-    pred = LearnedSmithPredictor(params, n_servos=6, delay_ticks=rec.delay_ticks, dt_s=rec.dt_s)
+    if params.horizon_ticks != rec.horizon_ticks:
+        raise ConfigError(f"predictor.horizon_ticks = {params.horizon_ticks}, but the recording was loaded for a "
+                          f"horizon of {rec.horizon_ticks} ticks")
+    pred = LearnedSmithPredictor(params, n_servos=6, dt_s=rec.dt_s)
     pred.reset(rec.u_init_rad)
     obs = VelocityObserver(config.observer, rec.dt_s)
     obs.reset(rec.pose[0])
@@ -74,7 +76,7 @@ def prequential_xy_rms_mm(rec: Recording, params: PredictorParams, config: RunCo
         x = rec.pose[k]
         y[k] = pred.step(k, x, obs.step(x), u_prev).correction
         u_prev = rec.applied_rad[k]
-    d = rec.delay_ticks
+    d = rec.horizon_ticks
     target = rec.pose[d:] - rec.pose[:-d]
     err = (y[:-d] - target)[warmup_ticks:, :2]
     tgt = target[warmup_ticks:, :2]

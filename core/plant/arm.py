@@ -20,7 +20,8 @@ Model (docs/method.md, "The simulated arm"): lumped PCC dynamics in q in R^6
 
 Integration (``integrator``, ``substeps`` steps of h = dt / substeps per tick; equations in
 ``_advance_tick``): each substep advances the servos and the drive (``_actuators``: first-order position lag,
-exact over h, then the rate and position limits, then the backlash), then the mechanics:
+exact over h, then the rate and position limits, then the backlash; before them the servo's velocity profile
+when it is on), then the mechanics:
 
 - ``"semi_implicit_euler"`` (the ``ArmParams`` default, 20 substeps = 1 kHz): ``q_dot += h q_ddot(q, q_dot)``,
   then ``q += h q_dot``; first order (undamped energy error ~5 % of the oscillation energy over 2 s at
@@ -30,16 +31,20 @@ exact over h, then the rate and position limits, then the backlash), then the me
   forces, so 4 substeps replace 20 and the 60 s trajectory is nearer the converged one (0.07 mm against
   Euler-20's 0.3 mm; ``tests/core/test_arm_integrators.py``).
 
-The servo is the Dynamixel's own position loop (a lag and a speed limit, ``ArmParams``); the play between horn
-and cable is a dead zone or Dahl friction hysteresis (``drive_play``), both in ``_actuators``. Where a further
-mechanism goes (a profile acceleration, tension-dependent sheath friction, slack): its state gets rows in the
-packed state (``S_*``, set in ``Arm.reset``); the drive's in ``_actuators``, a cable law in ``_cable_tension``,
-whose tangent k_t, c_t the Newmark step uses. Both are called once per substep by either integrator.
+The servo is the Dynamixel's own position loop (a lag and a speed limit, ``ArmParams``), optionally behind its
+velocity profile; the play between horn and cable is a dead zone or Dahl friction hysteresis (``drive_play``),
+all in ``_actuators``. Where a further mechanism goes (tension-dependent sheath friction, slack): its state gets
+rows in the packed state (``S_*``, set in ``Arm.reset``); the drive's in ``_actuators``, a cable law in
+``_cable_tension``, whose tangent k_t, c_t the Newmark step uses. Both are called once per substep by either
+integrator. The kernels read their parameters from packed arrays by the named indices ``SC_*``, ``V6_*``,
+``V3_*``.
 
 Timing (tick k is t_k = k dt): ``step(u_k)`` is called at tick k with the command computed from x_k.
 ``applied_rad`` = u_k clipped to the servo limits; it enters a FIFO and is the servo *target* during
-[t_{k+D-1}, t_{k+D}); ``step`` integrates [t_k, t_{k+1}) and returns x_{k+1}. So a command change at
-tick k first changes the returned pose x_{k+D} (D = ``delay_ticks``), never earlier.
+[t_{k+D-1}, t_{k+D}) (D = ``transport_delay_ticks``); ``step`` integrates [t_k, t_{k+1}) and returns the pose
+measured at t_{k+1-L} (L = ``tracker_latency_ticks``). So a command change at tick k first changes the returned
+pose of tick k + D + L (the chain's dead time, ``ArmParams.dead_time_ticks``), never earlier; after it, the
+servo's position loop (``servo_tau_s``, the profile) and the arm's mechanics shape the response.
 
 Randomness (parameter jitter at ``reset``, servo noise, tracker noise and drift) comes from one
 ``numpy.random.Generator`` seeded by ``seed``; ``reset()`` re-creates it, so every reset replays the
@@ -48,6 +53,7 @@ same run.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -123,8 +129,17 @@ class ArmParams:
     # where a run starts: every servo at this angle, the arm at the static equilibrium it gives; mid range (pi)
     # is the centre of the workspace (mid height on the axis)
     initial_command_rad: float = math.pi
-    # timing
-    delay_ticks: int = 7
+    # the Dynamixel's velocity profile (Profile Velocity(112), Profile Acceleration(108); 0 = infinite, as on the
+    # servo): the goal is approached along a trapezoidal velocity trajectory that starts from the profile's present
+    # velocity ("velocity override", ROBOTIS e-manual) and the position loop follows that trajectory. Off on the
+    # shipped arm (docs/calibration.md: with it the high gain oscillates with the delay cut too)
+    servo_profile_velocity_rad_per_s: float = 0.0
+    servo_profile_acceleration_rad_per_s2: float = 0.0
+    # the lag chain's dead times (docs/calibration.md, "The lag chain"): a command computed at tick k reaches the
+    # servos' targets transport_delay_ticks later (sensing, communication and the servo bus: the paper's 0.14 s), and
+    # the pose a tick reports was measured tracker_latency_ticks earlier (the tracker's measurement cycle and filter)
+    transport_delay_ticks: int = 7
+    tracker_latency_ticks: int = 0
     dt_s: float = 0.02
     # integration: INTEGRATORS, ``substeps`` steps per tick (see _advance_tick). Newmark (implicit in the stiff
     # elastic and cable forces) at 4 substeps: a quarter of the work of Euler at 20 and closer to the converged
@@ -151,7 +166,7 @@ class ArmParams:
         non_negative = (
             "sensor_offset_m", "sensor_mass_kg", "cable_damping_ns_per_m", "gravity_m_per_s2",
             "servo_noise_rad", "tracker_noise_position_m", "tracker_noise_angle_rad", "backlash_rad",
-            "tracker_drift_m_per_sqrt_s",
+            "tracker_drift_m_per_sqrt_s", "servo_profile_velocity_rad_per_s", "servo_profile_acceleration_rad_per_s2",
         )
         for name in non_negative:
             value = getattr(self, name)
@@ -173,19 +188,36 @@ class ArmParams:
             raise ConfigError(f"ArmParams.drive_play {self.drive_play!r} unknown; valid: {', '.join(DRIVE_PLAYS)}")
         if self.integrator not in INTEGRATORS:
             raise ConfigError(f"ArmParams.integrator {self.integrator!r} unknown; valid: {', '.join(INTEGRATORS)}")
-        for name in ("delay_ticks", "substeps"):
+        for name, low in (("transport_delay_ticks", 1), ("substeps", 1), ("tracker_latency_ticks", 0)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not value >= 1:
-                raise ConfigError(f"ArmParams.{name} must be an integer >= 1, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, int) or not value >= low:
+                raise ConfigError(f"ArmParams.{name} must be an integer >= {low}, got {value!r}")
         for name in ("mount_position_m", "mount_rotvec_rad"):
             value = getattr(self, name)
             if len(value) != 3 or not all(math.isfinite(v) for v in value):
                 raise ConfigError(f"ArmParams.{name} must be 3 finite numbers, got {value!r}")
 
+    @property
+    def dead_time_ticks(self) -> int:
+        """The chain's dead time, command to reported pose: transport + tracker latency (what a lag cut cuts)."""
+        return self.transport_delay_ticks + self.tracker_latency_ticks
+
+    @property
+    def whole_lag_ticks(self) -> int:
+        """The chain's whole input-output lag in ticks: its dead time plus the servo loop's time constant (the mean
+        delay of a first-order lag), rounded - the horizon of a Smith predictor that knew the whole lag."""
+        return self.dead_time_ticks + int(round(self.servo_tau_s / self.dt_s))
+
+    def lag_cut(self) -> ArmParams:
+        """The same arm with its dead time cut to one tick (transport 1, no tracker latency): the check that the
+        delay, not the rest of the arm, is what makes the high gain fail."""
+        return dataclasses.replace(self, transport_delay_ticks=1, tracker_latency_ticks=0)
+
 
 @dataclass(frozen=True)
 class ArmStep:
-    """Result of one tick: measured pose x_{k+1}, its noise-free value, and the accepted command u_k."""
+    """Result of one tick: the reported pose x_{k+1} (measured ``tracker_latency_ticks`` earlier), the arm's
+    noise-free pose now, and the accepted command u_k."""
 
     pose: np.ndarray  # (6,) measured [position_m, rotvec_rad], world frame
     true_pose: np.ndarray  # (6,) noise-free pose
@@ -341,17 +373,58 @@ def _measure(true_pose, position_noise, angle_noise, out):
         out[3 + i] = rv[i]
 
 
-# Rows of the packed state ``Arm._state`` (7, 6): the integrators' state, what the tick kernel reads and writes.
-# A new mechanism adds its rows here (e.g. the servo velocity of a position loop, a hysteresis state per cable),
-# sets them in ``Arm.reset`` and advances them in ``_actuators`` (servo and drive) or ``_cable_tension`` (cables).
-S_Q, S_QD, S_SERVO, S_WIND, S_WIND_RATE, S_TENSION, S_DRIFT = range(7)  # S_DRIFT: first 3 entries
+# Rows of the packed state ``Arm._state`` (N_STATE_ROWS, 6): the integrators' state, what the tick kernel reads and
+# writes. A new mechanism adds its rows here, sets them in ``Arm.reset`` and advances them in ``_actuators`` (servo
+# and drive) or ``_cable_tension`` (cables). S_DRIFT uses its first 3 entries.
+(S_Q, S_QD, S_SERVO, S_WIND, S_WIND_RATE, S_TENSION, S_DRIFT, S_PROFILE_POSITION, S_PROFILE_VELOCITY,
+ N_STATE_ROWS) = range(10)
+
+# The tick kernel's packed parameters (set in ``Arm.reset``): ``Arm._scal`` (N_SCAL,) scalars, ``Arm._vec6``
+# (N_VEC6, 6) one value per servo or configuration coordinate, ``Arm._vec3`` (N_VEC3, 3).
+(SC_SUBSTEP_S, SC_SERVO_ALPHA, SC_SERVO_MAX_STEP, SC_LENGTH0, SC_RADIUS, SC_SENSOR_OFFSET, SC_INERTIA_FLOOR,
+ SC_SERVO_NOISE, SC_DRIFT_STEP, SC_POSITION_NOISE, SC_ANGLE_NOISE, SC_HALF_PLAY, SC_PLAY_LAW, SC_PROFILE_VELOCITY,
+ SC_PROFILE_ACCELERATION, N_SCAL) = range(16)
+(V6_STIFFNESS, V6_PATH0, V6_FREE0, V6_PULLEY_RADIUS, V6_CABLE_STIFFNESS, V6_CABLE_DAMPING, V6_SERVO_LOWER,
+ V6_SERVO_UPPER, N_VEC6) = range(9)
+V3_MASSES, V3_GRAVITY_BASE, V3_BASE_POSITION, N_VEC3 = range(4)
 
 
 @njit(cache=True)
-def _actuators(state, target, wind_noise, h, alpha, max_step, half_play, play_law, lower, upper, wind):
+def _profile_step(goal, position, velocity, h, v_max, a_max):
+    """One substep of the Dynamixel's velocity profile toward ``goal`` from (``position``, ``velocity``); returns
+    the new (position, velocity). The speed toward the goal is capped by the profile velocity v_max, by the speed
+    from which a_max still stops at the goal, sqrt(2 a_max |e|), and by |e| / h (no overshoot within a substep); the
+    velocity moves toward that target by at most a_max h (0 for v_max or a_max: infinite, as on the servo)."""
+    err = goal - position
+    speed = abs(err) / h
+    if v_max > 0.0 and v_max < speed:
+        speed = v_max
+    if a_max > 0.0:
+        brake = math.sqrt(2.0 * a_max * abs(err))
+        if brake < speed:
+            speed = brake
+    target = speed if err >= 0.0 else -speed
+    if a_max > 0.0:
+        dv = target - velocity
+        limit = a_max * h
+        if dv > limit:
+            dv = limit
+        elif dv < -limit:
+            dv = -limit
+        velocity += dv
+    else:
+        velocity = target
+    return position + velocity * h, velocity
+
+
+@njit(cache=True)
+def _actuators(state, target, wind_noise, h, scal, lower, upper, wind):
     """Advance servos and drive over one substep of length h, at its end write the cable winding ``wind``.
 
-    Servo: u += clip(alpha (target - u), -rate h, rate h), alpha = 1 - exp(-h / tau), clipped to [lower,
+    Profile (``servo_profile_*``, when either is > 0): the goal g the position loop follows is the profile's
+    position, which moves toward the target at most at the profile velocity and accelerates at most at the profile
+    acceleration (``_profile_step``); without a profile g = target.
+    Servo: u += clip(alpha (g - u), -rate h, rate h), alpha = 1 - exp(-h / tau), clipped to [lower,
     upper] (the first-order lag, exact over h, then the rate and position limits). The play between horn
     and cable (total width 2 b, b = half_play: the sheath friction and slack of a cable drive) makes the
     effective winding w lag the horn angle u by the lost motion delta = u - w, |delta| <= b:
@@ -364,13 +437,26 @@ def _actuators(state, target, wind_noise, h, alpha, max_step, half_play, play_la
 
     w_dot = (w - w_prev) / h. Cable winding = w + wind_noise (noise held over the tick).
 
-    The servo block is the Dynamixel's P position loop with its PWM limit (``ArmParams``); a servo with more
-    state (a profile acceleration) would keep it in rows of the packed state."""
+    The servo block is the Dynamixel's P position loop with its PWM limit (``ArmParams``)."""
+    alpha = scal[SC_SERVO_ALPHA]
+    max_step = scal[SC_SERVO_MAX_STEP]
+    half_play = scal[SC_HALF_PLAY]
+    play_law = int(scal[SC_PLAY_LAW])
+    v_max = scal[SC_PROFILE_VELOCITY]
+    a_max = scal[SC_PROFILE_ACCELERATION]
+    profiled = v_max > 0.0 or a_max > 0.0
     servo = state[S_SERVO]
     wind_state = state[S_WIND]
     wind_rate = state[S_WIND_RATE]
+    profile_position = state[S_PROFILE_POSITION]
+    profile_velocity = state[S_PROFILE_VELOCITY]
     for i in range(6):
-        delta = alpha * (target[i] - servo[i])
+        goal = target[i]
+        if profiled:
+            profile_position[i], profile_velocity[i] = _profile_step(goal, profile_position[i], profile_velocity[i], h,
+                                                                     v_max, a_max)
+            goal = profile_position[i]
+        delta = alpha * (goal - servo[i])
         if delta > max_step:
             delta = max_step
         elif delta < -max_step:
@@ -423,12 +509,11 @@ def _advance_tick(integrator, state, target, wind_noise, n_sub, scal, vec6, mass
     the start of each tick (the winding noise is redrawn there, so the force jumps). Its 60 s trajectories
     are compared with the 20-substep Euler one in ``tests/core/test_arm_integrators.py``.
     """
-    h = scal[0]
-    geo = scal[3:7]
-    half_play = scal[11]
-    play_law = int(scal[12])
-    k_diag, path0, free0, rp, kc, cc, lower, upper = vec6[0], vec6[1], vec6[2], vec6[3], vec6[4], vec6[5], vec6[6], \
-        vec6[7]
+    h = scal[SC_SUBSTEP_S]
+    geo = scal[SC_LENGTH0:SC_INERTIA_FLOOR + 1]
+    k_diag, path0, free0 = vec6[V6_STIFFNESS], vec6[V6_PATH0], vec6[V6_FREE0]
+    rp, kc, cc = vec6[V6_PULLEY_RADIUS], vec6[V6_CABLE_STIFFNESS], vec6[V6_CABLE_DAMPING]
+    lower, upper = vec6[V6_SERVO_LOWER], vec6[V6_SERVO_UPPER]
     Dmat, A = mats[0], mats[1]
     q = state[S_Q]
     qd = state[S_QD]
@@ -440,7 +525,7 @@ def _advance_tick(integrator, state, target, wind_noise, n_sub, scal, vec6, mass
     acc = np.zeros(6)
     if integrator == _EULER:
         for _ in range(n_sub):
-            _actuators(state, target, wind_noise, h, scal[1], scal[2], half_play, play_law, lower, upper, wind)
+            _actuators(state, target, wind_noise, h, scal, lower, upper, wind)
             _accelerations(q, qd, wind, wind_rate, geo, masses, g_base, k_diag, Dmat, A, path0, free0, rp, kc, cc,
                            c1s, c2s, work, acc, T)
             for i in range(6):
@@ -462,7 +547,7 @@ def _advance_tick(integrator, state, target, wind_noise, n_sub, scal, vec6, mass
         for i in range(6):
             qs[i] = q[i] + h * qd[i] + half_h2 * acc[i]
             vs[i] = qd[i] + h * acc[i]
-        _actuators(state, target, wind_noise, h, scal[1], scal[2], half_play, play_law, lower, upper, wind)
+        _actuators(state, target, wind_noise, h, scal, lower, upper, wind)
         _forces(qs, vs, wind, wind_rate, geo, masses, g_base, k_diag, Dmat, A, path0, free0, rp, kc, cc, c1s, c2s,
                 work, T)
         for a in range(6):
@@ -497,28 +582,29 @@ def _tick(command, fifo, fifo_index, state, z, n_sub, integrator, scal, vec6, ve
     z (15,) standard normals: [0:6] servo noise, [6:9] drift increment, [9:12] position noise,
     [12:15] angle noise; drift += s_drift z[6:9]; pose = measured(true, drift + s_pos z[9:12], s_ang z[12:15]).
 
-    state: the rows S_*; scal = (h, alpha, max_step, L0, d, sensor offset, inertia floor, s_servo, s_drift,
-    s_pos, s_ang, half backlash, play law); vec6 rows = (k_diag, path0, free0, r_p, k_c, c_c, lower, upper);
-    vec3 rows = (masses, g in the base frame, base position); mats = (D, A); series = the PCC Taylor tables.
+    state: the rows S_*; scal, vec6, vec3: the packed parameters (SC_*, V6_*, V3_*); mats = (D, A); series = the PCC
+    Taylor tables.
     """
-    lower = vec6[6]
-    upper = vec6[7]
+    lower = vec6[V6_SERVO_LOWER]
+    upper = vec6[V6_SERVO_UPPER]
     applied = out[0]
     n_fifo = fifo.shape[0]
     for i in range(6):
         applied[i] = min(max(command[i], lower[i]), upper[i])
         fifo[fifo_index, i] = applied[i]
     target = fifo[(fifo_index + 1) % n_fifo].copy()
-    wind_noise = scal[7] * z[0:6]
-    _advance_tick(integrator, state, target, wind_noise, n_sub, scal, vec6, vec3[0], vec3[1], mats, series[0],
+    wind_noise = scal[SC_SERVO_NOISE] * z[0:6]
+    _advance_tick(integrator, state, target, wind_noise, n_sub, scal, vec6, vec3[V3_MASSES], vec3[V3_GRAVITY_BASE],
+                  mats, series[0],
                   series[1])
     if not (all_finite(state[S_Q]) and all_finite(state[S_QD])):
         return -1
     drift = state[S_DRIFT]
     for i in range(3):
-        drift[i] += scal[8] * z[6 + i]
-    kin.tip_pose_kernel(state[S_Q], scal[3], scal[4], scal[5], base_R, vec3[2], series[0], series[1], out[1])
-    _measure(out[1], drift[:3] + scal[9] * z[9:12], scal[10] * z[12:15], out[2])
+        drift[i] += scal[SC_DRIFT_STEP] * z[6 + i]
+    kin.tip_pose_kernel(state[S_Q], scal[SC_LENGTH0], scal[SC_RADIUS], scal[SC_SENSOR_OFFSET], base_R,
+                        vec3[V3_BASE_POSITION], series[0], series[1], out[1])
+    _measure(out[1], drift[:3] + scal[SC_POSITION_NOISE] * z[9:12], scal[SC_ANGLE_NOISE] * z[12:15], out[2])
     return (fifo_index + 1) % n_fifo
 
 
@@ -584,7 +670,7 @@ class Arm:
         self.servo_lower_rad = np.full(6, params.servo_lower_rad)
         self.servo_upper_rad = np.full(6, params.servo_upper_rad)
         self.dt_s = params.dt_s
-        self.delay_ticks = params.delay_ticks
+        self.dead_time_ticks = params.dead_time_ticks
         self._base_T = kin.base_transform(np.array(params.mount_position_m), np.array(params.mount_rotvec_rad))
         self._base_R = np.ascontiguousarray(self._base_T[:3, :3])
         self._base_p = np.ascontiguousarray(self._base_T[:3, 3])
@@ -646,21 +732,34 @@ class Arm:
                 f"({self.modal_frequencies_hz[-1]:.0f} Hz); use about {need}")
 
         # packed copies for the per-tick kernel (see ``_tick``)
-        self._scal = np.concatenate([[self._h, self._alpha, self._max_step], self._geo, self._sigma,
-                                     [0.5 * p.backlash_rad, float(DRIVE_PLAYS.index(p.drive_play))]])
-        self._vec6 = np.vstack([self._k_diag, self._path0, self._free0, self._rp, self._kc, self._cc,
-                                self.servo_lower_rad, self.servo_upper_rad])
+        self._scal = np.empty(N_SCAL)
+        self._scal[SC_SUBSTEP_S], self._scal[SC_SERVO_ALPHA], self._scal[SC_SERVO_MAX_STEP] = \
+            self._h, self._alpha, self._max_step
+        self._scal[SC_LENGTH0:SC_INERTIA_FLOOR + 1] = self._geo
+        self._scal[SC_SERVO_NOISE:SC_ANGLE_NOISE + 1] = self._sigma
+        self._scal[SC_HALF_PLAY] = 0.5 * p.backlash_rad
+        self._scal[SC_PLAY_LAW] = float(DRIVE_PLAYS.index(p.drive_play))
+        self._scal[SC_PROFILE_VELOCITY] = p.servo_profile_velocity_rad_per_s
+        self._scal[SC_PROFILE_ACCELERATION] = p.servo_profile_acceleration_rad_per_s2
+        self._vec6 = np.empty((N_VEC6, 6))
+        for row, values in ((V6_STIFFNESS, self._k_diag), (V6_PATH0, self._path0), (V6_FREE0, self._free0),
+                            (V6_PULLEY_RADIUS, self._rp), (V6_CABLE_STIFFNESS, self._kc), (V6_CABLE_DAMPING, self._cc),
+                            (V6_SERVO_LOWER, self.servo_lower_rad), (V6_SERVO_UPPER, self.servo_upper_rad)):
+            self._vec6[row] = values
         self._mats = np.stack([self._D, self._A])
-        self._vec3 = np.vstack([self._masses, self._g_base, self._base_p])
+        self._vec3 = np.empty((N_VEC3, 3))
+        self._vec3[V3_MASSES], self._vec3[V3_GRAVITY_BASE], self._vec3[V3_BASE_POSITION] = \
+            self._masses, self._g_base, self._base_p
         self._series = np.vstack([kin.C1_SERIES, kin.C2_SERIES])
 
         u_init = np.full(6, p.initial_command_rad)
         q_init = q_rest if p.initial_command_rad == 0.0 else self._newton_static(q_rest, u_init, fixed=False)
-        self._state = np.zeros((7, 6))  # rows S_Q .. S_DRIFT (see _tick); velocities, rates, tensions, drift 0
+        self._state = np.zeros((N_STATE_ROWS, 6))  # rows S_*; velocities, rates, tensions, drift 0
         self._state[S_Q] = q_init
         self._state[S_SERVO] = u_init
         self._state[S_WIND] = u_init  # backlash centred: the cable sits in the middle of the play
-        self._fifo = np.tile(u_init, (p.delay_ticks, 1))
+        self._state[S_PROFILE_POSITION] = u_init  # the profile at rest on the start command
+        self._fifo = np.tile(u_init, (p.transport_delay_ticks, 1))
         self._fifo_index = 0
         self._noise = np.empty((0, _N_TICK_NOISE))  # per-tick normals, drawn in blocks (see _tick_noise)
         self._noise_next = 0
@@ -671,6 +770,8 @@ class Arm:
         true_pose = self._true_pose()
         measured = self._measured(true_pose, z[0:3], z[3:6])
         true_pose.flags.writeable = False
+        # the tracker's latency: the poses measured and not yet reported, oldest first (the arm rests before tick 0)
+        self._latency = np.tile(measured, (p.tracker_latency_ticks, 1))
         return measured
 
     @property
@@ -705,6 +806,11 @@ class Arm:
         if index < 0:
             raise NumericalError(f"arm state became non-finite at tick {self.tick}")
         self._fifo_index = index
+        if self._latency.shape[0]:  # report the pose measured L ticks ago; this tick's joins the queue
+            slot = self.tick % self._latency.shape[0]
+            measured = self._latency[slot].copy()
+            self._latency[slot] = out[2]
+            out[2] = measured
         self.tick += 1
         out.flags.writeable = False
         return ArmStep(pose=out[2], true_pose=out[1], applied_rad=out[0])

@@ -74,11 +74,11 @@ class FeatureBuilder:
         params: FeatureParams,
         *,
         n_servos: int,
-        delay_ticks: int,
+        horizon_ticks: int,
         dt_s: float,
     ) -> None:
-        if n_servos < 1 or delay_ticks < 1 or not dt_s > 0:
-            raise ConfigError("n_servos and delay_ticks must be >= 1 and dt_s > 0")
+        if n_servos < 1 or horizon_ticks < 1 or not dt_s > 0:
+            raise ConfigError("n_servos and horizon_ticks must be >= 1 and dt_s > 0")
         self.params = params
         self.n_servos = n_servos
         self.center_rad = np.zeros(n_servos)
@@ -86,7 +86,7 @@ class FeatureBuilder:
         self.dim = n_servos * self.size_per_servo
         self._bank: LDNBank | None = None
         if params.kind == "ldn":
-            theta_s = params.ldn_theta_s or delay_ticks * dt_s
+            theta_s = params.ldn_theta_s or horizon_ticks * dt_s
             self._bank = LDNBank(n_servos, LDNParams(order=self.size_per_servo, theta_s=theta_s, dt_s=dt_s))
         self.reset(self.center_rad)
 

@@ -1,6 +1,7 @@
 """The learned Smith predictor: KRLST on [pose, velocity, command-history features].
 
-Timing (docs/method.md, one convention everywhere). At tick k, with D = ``delay_ticks``:
+Timing (docs/method.md, one convention everywhere). At tick k, with D = ``horizon_ticks`` (the delay the predictor
+compensates, ``PredictorParams.horizon_ticks``; not necessarily the arm's whole lag):
 
 - inputs: the measured pose x_k, the observer velocity xdot_hat_k and the applied command u_{k-1};
 - ``z_k = [N_x (x_k - x_ref), N_v xdot_hat_k, N_f features_k]`` (features summarise u up to u_{k-1});
@@ -84,9 +85,24 @@ class PredictorParams:
     """
 
     enabled: bool = True
+    # the delay it compensates, ticks: the paper's 0.14 s at 50 Hz. The LDN's window is this many ticks, the training
+    # target x_k - x_{k-D}, the correction the predicted change over it. A property of the predictor, not of the arm
+    # (on a real robot there is no simulated arm to read it from); the arm's own lag chain is [arm]'s
+    horizon_ticks: int = 7
+    # the inputs it keeps to pair them with their target, ticks (the horizon must fit in it)
+    buffer_ticks: int = 64
     features: FeatureParams = field(default_factory=FeatureParams)
     normalisation: NormalisationParams = field(default_factory=NormalisationParams)
     krlst: KRLSTParams = field(default_factory=KRLSTParams)
+
+    def __post_init__(self) -> None:
+        for name, value, low in (("buffer_ticks", self.buffer_ticks, 2), ("horizon_ticks", self.horizon_ticks, 1)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ConfigError(f"predictor.{name} must be an integer >= {low}, got {value!r}")
+        if not self.horizon_ticks < self.buffer_ticks:
+            raise ConfigError(f"predictor.horizon_ticks = {self.horizon_ticks} does not fit the predictor's buffer: "
+                              f"predictor.buffer_ticks = {self.buffer_ticks} must be larger")
+
 
 #: the sections of PredictorParams that shape the learned state (a snapshot must match them)
 LEARNED_SECTIONS = ("features", "normalisation", "krlst")
@@ -115,19 +131,17 @@ class LearnedSmithPredictor:
     """Learned Smith predictor (see the module docstring for the equations and the timing)."""
 
     def __init__(
-        self, params: PredictorParams, *, n_servos: int = 6, delay_ticks: int = 7, dt_s: float = 0.02
+        self, params: PredictorParams, *, n_servos: int = 6, dt_s: float = 0.02
     ) -> None:
-        if delay_ticks < 1:
-            raise ConfigError(f"delay_ticks must be >= 1, got {delay_ticks}")
         self.params = params
         self.n_servos = n_servos
-        self.delay_ticks = delay_ticks
+        self.horizon_ticks = params.horizon_ticks
         self.dt_s = dt_s
         norm = params.normalisation
         self.features = FeatureBuilder(
             params.features,
             n_servos=n_servos,
-            delay_ticks=delay_ticks,
+            horizon_ticks=params.horizon_ticks,
             dt_s=dt_s,
         )
         per = self.features.size_per_servo
@@ -155,8 +169,8 @@ class LearnedSmithPredictor:
         self.features.reset(u0)
         self.model.reset()
         self._x_ref: np.ndarray | None = None
-        # Buffered (tick, z, x) of the last D + 1 ticks: enough to form the pair of the current tick.
-        self._buffer: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=self.delay_ticks + 1)
+        # Buffered (tick, z, x) of the last ``buffer_ticks`` ticks, newest last: the pair of tick k takes tick k - D.
+        self._buffer: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=self.params.buffer_ticks)
         self._last_tick: int | None = None
         self.updates = 0
         self.relearns = 0
@@ -181,11 +195,13 @@ class LearnedSmithPredictor:
         z = np.empty(self.input_dim)
         _scaled_input(x, self._x_ref, v, feats, self._input_scale, z)
         pair = None
-        for tick, z_old, x_old in self._buffer:
-            if tick == k - self.delay_ticks:
-                y = np.empty(POSE_DIM)
-                _scaled_change(x, x_old, self._target_scale, y)
-                pair = TrainingPair(tick=k, z=z_old, y=y)
+        partner = k - self.horizon_ticks
+        for tick, z_old, x_old in reversed(self._buffer):
+            if tick <= partner:
+                if tick == partner:
+                    y = np.empty(POSE_DIM)
+                    _scaled_change(x, x_old, self._target_scale, y)
+                    pair = TrainingPair(tick=k, z=z_old, y=y)
                 break
         self._buffer.append((k, z, x.copy()))
         self._last_tick = k
@@ -244,7 +260,7 @@ class LearnedSmithPredictor:
         return {
             "params": to_dict(self.params),
             "n_servos": self.n_servos,
-            "delay_ticks": self.delay_ticks,
+            "horizon_ticks": self.horizon_ticks,
             "dt_s": self.dt_s,
             "krlst": self.model.state_dict(),
             "feature_center_rad": self.features.center_rad.copy(),
@@ -262,7 +278,9 @@ class LearnedSmithPredictor:
         """Restore :meth:`state_dict`. A state of a differently configured predictor -> ConfigError;
         missing keys, wrong shapes or non-finite values -> InputError; either way nothing changes."""
         try:
-            for name in ("n_servos", "delay_ticks", "dt_s"):
+            if "horizon_ticks" not in state and "delay_ticks" in state:  # a snapshot written before the key's rename
+                state = {**state, "horizon_ticks": state["delay_ticks"]}
+            for name in ("n_servos", "horizon_ticks", "dt_s"):
                 if state[name] != getattr(self, name):
                     raise ConfigError(f"snapshot {name} = {state[name]!r}, this predictor has "
                                       f"{getattr(self, name)!r}")
@@ -289,14 +307,15 @@ class LearnedSmithPredictor:
         if model.n_outputs != POSE_DIM or (model.input_dim or self.input_dim) != self.input_dim:
             raise InputError(f"snapshot model has {model.n_outputs} outputs and input_dim {model.input_dim}, "
                              f"expected {POSE_DIM} and {self.input_dim}")
-        if ticks.size > self.delay_ticks + 1 or (ticks.size and last_tick is None):
-            raise InputError(f"snapshot buffer of {ticks.size} ticks does not fit delay {self.delay_ticks}")
+        if ticks.size > self.params.buffer_ticks or (ticks.size and last_tick is None):
+            raise InputError(f"snapshot buffer of {ticks.size} ticks does not fit predictor.buffer_ticks = "
+                             f"{self.params.buffer_ticks}")
         # everything checked: now change the state
         self.model = model
         self.features.set_state(centre, feats)
         self._x_ref = x_ref
         self._buffer = deque(((int(t), z.copy(), x.copy()) for t, z, x in zip(ticks, zs, xs, strict=True)),
-                             maxlen=self.delay_ticks + 1)
+                             maxlen=self.params.buffer_ticks)
         self._last_tick = last_tick
         self.updates, self.relearns = counters
 

@@ -23,7 +23,7 @@ from core.run.trace import Trace
 
 
 def trace_from_messages(
-    items: Iterable[tuple[str, bytes]], *, topics: Topics, meta: dict, delay_ticks: int, dt_s: float,
+    items: Iterable[tuple[str, bytes]], *, topics: Topics, meta: dict, horizon_ticks: int, dt_s: float,
     allow_gaps: bool = False, max_ticks: int | None = None,
 ) -> Trace:
     """The run's trace from its recorded messages: tick k needs a pose, a command and a controller state
@@ -84,7 +84,7 @@ def trace_from_messages(
         if c is not None and state.mode != "baseline":
             tr.correction[k] = c.delta_pose
             tr.correction_var[k] = c.variance
-    tr.fill_targets(delay_ticks)
+    tr.fill_targets(horizon_ticks)
     tr.meta["modes"] = {mode: sum(1 for s in states.values() if s.mode == mode) for mode in
                         ("fresh", "stale", "none", "baseline")}
     tr.meta["rejected_messages"] = counter.rejected

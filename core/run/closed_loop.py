@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from common.messages import pose_vector_as_transmitted as as_transmitted
 from core.control.sindy import SindyModel
-from core.run.config import RunConfig, gain_of, method_of, with_run
+from core.run.config import RunConfig, run_meta, with_run
 from core.run.metrics import RunMetrics, run_metrics
 from core.run.parts import initial_command_rad, load_model, make_arm, make_controller, make_observer, make_predictor
 from core.run.trace import Trace
@@ -85,16 +85,7 @@ def run_experiment(
     observer = make_observer(config, x0)
     controller = make_controller(config, x0, model=model or load_model(config))
     predictor = make_predictor(config)
-    meta = {
-        "method": method_of(config),
-        "gain": gain_of(config),
-        "seed": seed,
-        "trajectory": config.trajectory.name,
-        "duration_s": config.protocol.duration_s,
-        "dt_s": dt_s,
-        "delay_ticks": config.arm.delay_ticks,
-        "transient_end_s": config.protocol.transient_end_s,
-    }
+    meta = run_meta(config, seed)
     tr = Trace.allocate(config.n_ticks, meta)
     true_x = arm.true_pose.copy()
     u_prev = initial_command_rad(config)
@@ -120,6 +111,6 @@ def run_experiment(
         tr.applied_rad[k] = st.applied_rad
         tr.velocity_hat[k] = xdot
         x, true_x, u_prev = st.pose, st.true_pose, st.applied_rad
-    tr.fill_targets(config.arm.delay_ticks)
+    tr.fill_targets(config.predictor.horizon_ticks)
     metrics = run_metrics(tr, config.protocol.transient_end_s, learned=predictor is not None)
     return RunResult(tr, metrics, time.perf_counter() - start)

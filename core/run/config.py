@@ -121,6 +121,21 @@ def method_of(config: RunConfig) -> str:
     return config.predictor.features.method if config.predictor.enabled else "baseline"
 
 
+def run_meta(config: RunConfig, seed: int) -> dict[str, Any]:
+    """The trace's ``meta`` of a run (in process or distributed): what it ran, its timing and its horizon."""
+    return {
+        "method": method_of(config),
+        "gain": gain_of(config),
+        "seed": seed,
+        "trajectory": config.trajectory.name,
+        "duration_s": config.protocol.duration_s,
+        "dt_s": config.arm.dt_s,
+        "horizon_ticks": config.predictor.horizon_ticks,  # the modelling target's: x_{k+H} - x_k
+        "dead_time_ticks": config.arm.dead_time_ticks,  # the arm's (the simulated one's; a robot's tables name none)
+        "transient_end_s": config.protocol.transient_end_s,
+    }
+
+
 def gain_of(config: RunConfig) -> str:
     """The gain's name when ``gain_factor_k1`` is one of the paper's, else ``k1x<factor>``."""
     factor = config.controller.gain_factor_k1

@@ -59,8 +59,7 @@ def make_predictor(config: RunConfig) -> LearnedSmithPredictor | None:
     """The learned Smith predictor, reset to the start command; None when the run has none (the baseline)."""
     if not config.predictor.enabled:
         return None
-    predictor = LearnedSmithPredictor(config.predictor, n_servos=N_SERVOS, delay_ticks=config.arm.delay_ticks,
-                                      dt_s=config.arm.dt_s)
+    predictor = LearnedSmithPredictor(config.predictor, n_servos=N_SERVOS, dt_s=config.arm.dt_s)
     predictor.reset(initial_command_rad(config))
     return predictor
 
@@ -98,6 +97,6 @@ def warm_up_predictor(config: RunConfig) -> None:
         return
     rng = np.random.default_rng(0)
     observer = make_observer(config, np.zeros(6))
-    for k in range(3 * config.arm.delay_ticks):
+    for k in range(3 * config.predictor.horizon_ticks):
         x = rng.normal(size=6) * 1e-3
         scratch.step(k, x, observer.step(x), rng.normal(size=6) * 1e-2)

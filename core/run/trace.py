@@ -6,10 +6,10 @@ Row k is tick k (t_k = k dt). Columns (all SI; poses are [position m (3), rotati
 - ``predicted_pose`` (N, 6) x_p,k = x_k + y_hat_k (= x_k for the baseline),
 - ``command_rad`` (N, 6) u_k, ``applied_rad`` (N, 6) what the servo bus accepted,
 - ``correction`` (N, 6) y_hat_k and ``correction_var`` (N, 6) its variance (zeros for the baseline),
-- ``target`` (N, 6) x_{k+D} - x_k, the modelling target (NaN for the last D rows, which have no future),
+- ``target`` (N, 6) x_{k+D} - x_k over the predictor's horizon D, the modelling target (NaN for the last D rows),
 - ``velocity_hat`` (N, 6) the observer's velocity.
 
-``meta`` is a JSON-able dict (method, gain, seed, trajectory, dt_s, delay_ticks, the full config ...).
+``meta`` is a JSON-able dict (method, gain, seed, trajectory, dt_s, horizon_ticks, the full config ...).
 """
 
 from __future__ import annotations
@@ -63,11 +63,11 @@ class Trace:
         six = lambda: np.zeros((n_ticks, 6))  # noqa: E731
         return cls(np.zeros(n_ticks), *(six() for _ in ARRAYS[1:]), meta=dict(meta or {}))
 
-    def fill_targets(self, delay_ticks: int) -> None:
-        """target_k = x_{k+D} - x_k on the measured pose; NaN where k + D is past the end."""
+    def fill_targets(self, horizon_ticks: int) -> None:
+        """target_k = x_{k+D} - x_k on the measured pose, D = ``horizon_ticks``; NaN where k + D is past the end."""
         self.target[:] = np.nan
-        if len(self) > delay_ticks:
-            self.target[:-delay_ticks] = self.pose[delay_ticks:] - self.pose[:-delay_ticks]
+        if len(self) > horizon_ticks:
+            self.target[:-horizon_ticks] = self.pose[horizon_ticks:] - self.pose[:-horizon_ticks]
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

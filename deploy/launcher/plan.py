@@ -117,7 +117,8 @@ class Plan:
         if name == "viz":
             def viz(n: int) -> list[str]:
                 rrd = self.run_dir / ("run.rrd" if n == 0 else f"run.{n}.rrd")
-                out = ["viz", "--robot", self.args.robot, "--rrd", str(rrd), "--dt", str(self.config.arm.dt_s)]
+                out = ["viz", "--robot", self.args.robot, "--rrd", str(rrd), "--dt", str(self.config.arm.dt_s),
+                       "--horizon-ticks", str(self.config.predictor.horizon_ticks)]
                 return out + self.viz_options()
 
             return ServiceSpec("viz", viz(0), restart_args=viz)

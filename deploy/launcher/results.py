@@ -15,7 +15,7 @@ from common.errors import RecordingError
 from common.topics import Topics
 from core.run.bus_trace import metrics_of, trace_from_messages
 from core.run.closed_loop import summary_table
-from core.run.config import gain_of, method_of
+from core.run.config import gain_of, method_of, run_meta
 from deploy.launcher.arguments import Request
 from deploy.launcher.plan import recording_part
 from deploy.launcher.session import Session
@@ -36,9 +36,7 @@ def report(request: Request, session: Session, wall_s: float) -> int:
     run_dir, statuses, stopped, out = session.plan.run_dir, session.statuses, session.stopped, session.out
     method, gain = method_of(config), gain_of(config)
     dt_s, n_ticks = config.arm.dt_s, config.n_ticks
-    meta = {"method": method, "gain": gain, "seed": args.seed, "trajectory": config.trajectory.name,
-            "duration_s": config.protocol.duration_s, "dt_s": dt_s, "delay_ticks": config.arm.delay_ticks,
-            "transient_end_s": config.protocol.transient_end_s, "clock": "lockstep" if args.lockstep else "real time"}
+    meta = {**run_meta(config, args.seed), "clock": "lockstep" if args.lockstep else "real time"}
     meta["devices"] = request.devices
     meta["security"] = "tls+acl" if request.secure else "none"
     recorder = supervisor.services.get("recorder")
@@ -47,7 +45,8 @@ def report(request: Request, session: Session, wall_s: float) -> int:
     trace, trace_error = None, ""
     try:
         trace = trace_from_messages(run_items(recorded, topics, n_ticks, first_frame), topics=topics, meta=meta,
-                                    delay_ticks=config.arm.delay_ticks, dt_s=dt_s, allow_gaps=not args.lockstep,
+                                    horizon_ticks=config.predictor.horizon_ticks, dt_s=dt_s,
+                                    allow_gaps=not args.lockstep,
                                     max_ticks=n_ticks)
         trace.save(run_dir / "trace.npz")
     except RecordingError as exc:

@@ -26,7 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from experiments.calibration.objective import (
+    LAG_CUT_GAINS,
     cell_stats,
+    lag_cut_label,
     max_log_ratio,
     roundness_by_gain,
     score,
@@ -48,6 +50,7 @@ class RunJob:
     gain: str
     seed: int
     overrides: tuple[str, ...]
+    lag_cut: bool = False  # the arm's dead time cut to one tick (ArmParams.lag_cut); the row's gain is "<gain>~cut"
 
 
 @dataclass(frozen=True)
@@ -102,11 +105,12 @@ def identify_overrides(overrides: Iterable[str]) -> list[str]:
     return [*arm.values(), *MODEL_RECIPE_OVERRIDES]
 
 
-def identify_task(arm: Any, params: Any) -> Any:
-    """On a worker: the SINDYc model identified on ``arm`` with the excitation ``params``."""
+def identify_task(arm: Any, params: Any, shift_ticks: int) -> Any:
+    """On a worker: the SINDYc model identified on ``arm`` with the excitation ``params``, the commands shifted by
+    ``shift_ticks`` (the predictor's horizon: the delay the lab knows)."""
     from experiments.identification import identify_arm
 
-    return identify_arm(arm, params).model
+    return identify_arm(arm, params, shift_ticks=shift_ticks).model
 
 
 class ModelPerArm:
@@ -148,16 +152,17 @@ class ModelPerArm:
         identification raises)."""
         from core.run.config import load_run_config
 
-        arm = load_run_config(self.config_paths, identify_overrides((*self.base_overrides, *trial_overrides))).arm
-        key = repr((arm, self.params))
+        config = load_run_config(self.config_paths, identify_overrides((*self.base_overrides, *trial_overrides)))
+        arm, shift = config.arm, config.predictor.horizon_ticks
+        key = repr((arm, self.params, shift))
         with self._lock:  # parallel trials: one identification per arm
             if key not in self._paths:
                 path = self.folder / f"model_{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
                 if not path.exists():
                     if self.engine is None:
-                        model = identify_task(arm, self.params)
+                        model = identify_task(arm, self.params, shift)
                     else:
-                        task = self.engine.submit(identify_task, arm, self.params, name="identify")
+                        task = self.engine.submit(identify_task, arm, self.params, shift, name="identify")
                         (model,) = self.engine.wait([task], stop=self.stop)
                         if isinstance(model, TaskLost):
                             raise RuntimeError(f"the identification's worker was lost: {model.error}")
@@ -195,13 +200,15 @@ class Evaluator:
 
         rows: list[dict[str, Any] | None] = [None] * len(jobs)
         payloads, where = [], []
-        configs: dict[tuple[str, ...], Any] = {}
+        configs: dict[tuple[tuple[str, ...], bool], Any] = {}
         for i, j in enumerate(jobs):
             try:
-                if j.overrides not in configs:
+                if (j.overrides, j.lag_cut) not in configs:
                     config = load_run_config(self.config_paths, (*self.base_overrides, *j.overrides))
-                    configs[j.overrides] = (config, self._model(config.model.resolved()))
-                config, model = configs[j.overrides]
+                    if j.lag_cut:
+                        config = lag_cut_config(config)
+                    configs[(j.overrides, j.lag_cut)] = (config, self._model(config.model.resolved()))
+                config, model = configs[(j.overrides, j.lag_cut)]
             except Exception as exc:  # a setting the config or the model file refuses: a bad trial
                 rows[i] = failed_run(j.trial, j.gain, j.seed, f"{type(exc).__name__}: {exc}")
                 continue
@@ -212,13 +219,28 @@ class Evaluator:
             j = jobs[i]
             rows[i] = failed_run(j.trial, j.gain, j.seed, f"worker lost: {out.error}") if isinstance(out, TaskLost) \
                 else out
+        for row, j in zip(rows, jobs, strict=True):
+            if row is not None and j.lag_cut:
+                row["gain"] = lag_cut_label(j.gain)
         return [r for r in rows if r is not None]
 
 
+def lag_cut_config(config: Any) -> Any:
+    """``config`` with the arm's dead time cut to one tick (``ArmParams.lag_cut``), beside the configured one."""
+    from core.run.config import with_keys
+
+    cut = config.arm.lag_cut()
+    return with_keys(config, {"arm.transport_delay_ticks": cut.transport_delay_ticks,
+                              "arm.tracker_latency_ticks": cut.tracker_latency_ticks}, variant=True,
+                     by="softsmith calibrate's lag cut")
+
+
 def evaluate(trial: Trial, evaluator: Any, seeds: Sequence[int], paper: dict[tuple[str, str], float],
-             statistic: str = "mean", paper_std: dict[tuple[str, str], float] | None = None) -> Trial:
+             statistic: str = "mean", paper_std: dict[tuple[str, str], float] | None = None, *,
+             lag_cut: bool = False) -> Trial:
     """Run the trial's baseline runs and fill in its cells and figures; ``paper_std`` (the paper's spreads, for
-    the ``target`` figure) defaults to the shipped table's."""
+    the ``target`` figure) defaults to the shipped table's; ``lag_cut``: also the low and high gains with the dead
+    time cut (the ``target`` figure's rule; without them that figure is inf)."""
     if paper_std is None:
         paper_std = paper_baseline_std()
     overrides = trial.overrides
@@ -234,6 +256,8 @@ def evaluate(trial: Trial, evaluator: Any, seeds: Sequence[int], paper: dict[tup
             return trial
         overrides = (*overrides, f"model.path={trial.model_path}")
     jobs = [RunJob(trial.index, g, s, overrides) for g in GAINS for s in seeds]
+    if lag_cut:
+        jobs += [RunJob(trial.index, g, s, overrides, lag_cut=True) for g in LAG_CUT_GAINS for s in seeds]
     trial.runs = evaluator.run(jobs)
     trial.cells = cell_stats(trial.runs, statistic)
     means = {k: v[0] for k, v in trial.cells.items()}

@@ -27,7 +27,14 @@ little stricter on the low side than the "within 25 %" figure ``worst_cell`` = m
 
     target = max( max_cells |sim / paper - 1| / 0.20,             each cell within 20 %
                   max_cells std_sim / (3 std_paper),              repeatable: at most 3x the paper's spread
-                  max_{low, medium} CV_stable / 0.08 )            a round path at low and medium gain
+                  max_{low, medium} CV_stable / 0.08,             a round path at low and medium gain
+                  (high_cut / high) / 0.5,                        the delay makes the high gain fail ...
+                  |low_cut / low - 1| / 0.25 )                    ... and not the low gain
+
+high_cut and low_cut are the stable cells of the same baseline runs with the arm's dead time cut to one tick
+(``ArmParams.lag_cut``: the lag chain's transport and tracker latency; the servo loop stays) - the gain ``~cut``
+rows of a trial, run with ``target`` only. With the dead time cut the high gain must lose at least half its
+error and the low gain change by less than a quarter.
 
 CV_stable is the coefficient of variation of the tip's distance from the circle's centre in the stable phase
 (:func:`core.run.metrics.path_character`), the mean over the seeds: a lagging circle has ~0.03-0.06, the
@@ -110,6 +117,35 @@ TARGET_CELL_BAND = 0.20
 TARGET_STD_FACTOR = 3.0
 TARGET_ROUNDNESS_CV = 0.08
 TARGET_ROUND_GAINS = ("low", "medium")
+#: the lag-cut rule: the gains run again with the dead time cut, how their rows are labelled, and the bounds
+LAG_CUT_GAINS = ("low", "high")
+LAG_CUT_SUFFIX = "~cut"
+TARGET_HIGH_CUT_RATIO = 0.5
+TARGET_LOW_CUT_CHANGE = 0.25
+
+
+def lag_cut_label(gain: str) -> str:
+    """The gain label of a run with the dead time cut (``low~cut``)."""
+    return gain + LAG_CUT_SUFFIX
+
+
+def lag_cut_ratios(cells: dict[tuple[str, str], tuple[float, float, int]]) -> dict[str, float]:
+    """{gain: stable cell with the dead time cut / the stable cell} for the lag-cut gains; NaN where missing."""
+    out = {}
+    for g in LAG_CUT_GAINS:
+        base = cells.get((g, "stable"), (math.nan,))[0]
+        cut = cells.get((lag_cut_label(g), "stable"), (math.nan,))[0]
+        out[g] = cut / base if math.isfinite(base) and math.isfinite(cut) and base > 0 else math.nan
+    return out
+
+
+def lag_cut_figure(cells: dict[tuple[str, str], tuple[float, float, int]]) -> float:
+    """The lag-cut terms of the ``target`` figure (<= 1: with the dead time cut the high gain
+    keeps at most half its stable error, the low gain changes by less than 25 %); inf if a cell is missing."""
+    ratios = lag_cut_ratios(cells)
+    if not all(math.isfinite(r) for r in ratios.values()):
+        return math.inf
+    return max(ratios["high"] / TARGET_HIGH_CUT_RATIO, abs(ratios["low"] - 1.0) / TARGET_LOW_CUT_CHANGE)
 OBJECTIVES = tuple(OBJECTIVE_FIGURES)
 
 
@@ -125,8 +161,9 @@ def roundness_by_gain(runs: Iterable[dict[str, Any]]) -> dict[str, float]:
 def target_figure(cells: dict[tuple[str, str], tuple[float, float, int]], roundness: dict[str, float],
                   paper_mm: dict[tuple[str, str], float], paper_std_mm: dict[tuple[str, str], float]) -> float:
     """The ``target`` objective (module doc): <= 1 when every cell is within 20 % of the paper's, every
-    cell's std over the seeds at most 3x the paper's, and the low and medium gains' stable path round (CV <=
-    0.08); inf if a cell or a roundness is missing or not finite."""
+    cell's std over the seeds at most 3x the paper's, the low and medium gains' stable path round (CV <=
+    0.08) and the lag-cut rule holds (:func:`lag_cut_figure`); inf if a cell or a roundness is missing or not
+    finite."""
     terms = []
     for key, target in paper_mm.items():
         centre, std, _ = cells.get(key, (math.nan, math.nan, 0))
@@ -139,6 +176,7 @@ def target_figure(cells: dict[tuple[str, str], tuple[float, float, int]], roundn
         if not math.isfinite(cv):
             return math.inf
         terms.append(cv / TARGET_ROUNDNESS_CV)
+    terms.append(lag_cut_figure(cells))
     return float(max(terms))
 
 

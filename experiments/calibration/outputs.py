@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import apply_overrides, dump_tables
-from experiments.calibration.objective import best_trial, roundness_by_gain
+from experiments.calibration.objective import LAG_CUT_GAINS, best_trial, lag_cut_ratios, roundness_by_gain
 from experiments.calibration.space import Param, override_text
 from experiments.calibration.trials import Trial
 from experiments.stats import GAINS, PHASES
@@ -31,7 +31,8 @@ def _cell_columns() -> list[str]:
 
 def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]) -> None:
     cols = ["trial", "stage", *[p.key for p in space], *_cell_columns(), "score", "max_log_ratio", "worst_cell",
-            "target", "low_cv", "medium_cv", "high_cv", "failed_runs", "model"]
+            "target", "low_cv", "medium_cv", "high_cv", *[f"{g}_cut_ratio" for g in LAG_CUT_GAINS], "failed_runs",
+            "model"]
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
@@ -43,9 +44,11 @@ def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]
                     cells += [f"{mean:.4f}", f"{std:.4f}"]
             failed = sum(1 for r in t.runs if r["error"])
             cv = roundness_by_gain(t.runs)
+            cut = lag_cut_ratios(t.cells)
             w.writerow([t.index, t.stage, *[t.values[p.key] for p in space], *cells, f"{t.score:.6f}",
                         f"{t.max_log:.6f}", f"{t.worst:.4f}", f"{t.target:.4f}",
-                        *[f"{cv.get(g, math.nan):.4f}" for g in GAINS], failed, t.model_path])
+                        *[f"{cv.get(g, math.nan):.4f}" for g in GAINS], *[f"{cut[g]:.4f}" for g in LAG_CUT_GAINS],
+                        failed, t.model_path])
 
 
 def write_runs_csv(path: Path, trials: Sequence[Trial]) -> None:
@@ -74,6 +77,10 @@ def format_cells(trial: Trial, paper: dict[tuple[str, str], float]) -> str:
                          f"{mean / paper[(g, p)]:6.3f}")
     cv = roundness_by_gain(trial.runs)
     lines.append("stable roundness CV: " + ", ".join(f"{g} {cv.get(g, math.nan):.3f}" for g in GAINS))
+    cut = lag_cut_ratios(trial.cells)
+    if any(math.isfinite(v) for v in cut.values()):
+        lines.append("stable error with the dead time cut to one tick / without: "
+                     + ", ".join(f"{g} {cut[g]:.3f}" for g in LAG_CUT_GAINS))
     lines.append(f"score {trial.score:.4f} (mean |ln(sim/paper)|), max |ln(sim/paper)| {trial.max_log:.4f}, "
                  f"worst cell {trial.worst:+.1%} off, target {trial.target:.3f} (<= 1: every rule holds)")
     return "\n".join(lines)
@@ -90,6 +97,7 @@ def best_record(space: Sequence[Param], trial: Trial, paper: dict[tuple[str, str
         "worst_cell": trial.worst,
         "target": trial.target,
         "roundness_cv": roundness_by_gain(trial.runs),
+        "lag_cut_ratio": lag_cut_ratios(trial.cells),
         "values": trial.values,
         "set": [f"--set {o}" for o in trial.overrides],
         "model": trial.model_path,

@@ -99,7 +99,7 @@ def search(
         values = {p.key: p.suggest(ot) for p in space}
         stage = ot.user_attrs.get("stage", sampler)
         t = Trial(ot.number, stage, values, tuple(override_text(p, values[p.key]) for p in space))
-        evaluate(t, evaluator, seeds, paper, statistic, paper_std)
+        evaluate(t, evaluator, seeds, paper, statistic, paper_std, lag_cut=objective == "target")
         for k, v in trial_attrs(t).items():
             ot.set_user_attr(k, v)
         return float(getattr(t, figure))

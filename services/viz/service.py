@@ -123,8 +123,8 @@ class VizParams:
     gRPC on ``grpc_port``, web viewer on ``web_port``; 0 = a free port; the URL is printed, logged and in the
     config query), keeping at most
     ``server_memory_limit`` (e.g. "256MiB", "5%" of the RAM) for viewers that connect late. ``dt_s``
-    maps ticks to the time timeline, ``delay_ticks`` is D (modelling error), ``queue_capacity`` bounds
-    the receive queue, ``history_ticks`` the pairing buffers.
+    maps ticks to the time timeline, ``delay_ticks`` is the predictor's horizon D (modelling error),
+    ``queue_capacity`` bounds the receive queue, ``history_ticks`` the pairing buffers.
     """
 
     rrd_path: str = ""
@@ -512,6 +512,9 @@ def add_viz_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--robot", default="sim0", metavar="NAME", help="robot namespace (default sim0)")
     parser.add_argument("--dt", type=float, default=0.02, metavar="S", help="tick period in s (default 0.02)")
+    parser.add_argument("--horizon-ticks", type=int, default=7, metavar="D",
+                        help="the predictor's horizon: the modelling error compares its correction with x_{k+D} - x_k "
+                             "(default 7; softsmith up passes predictor.horizon_ticks)")
     parser.add_argument(
         "--connect",
         action="append",
@@ -535,6 +538,7 @@ def viz(args: argparse.Namespace) -> int:
         web_port=args.web_port,
         robot=args.robot,
         dt_s=args.dt,
+        delay_ticks=args.horizon_ticks,
     )
     config = BusConfig.resolve(args.connect)  # the command line wins over the environment
     stop = threading.Event()

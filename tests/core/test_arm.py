@@ -12,7 +12,29 @@ from scipy.optimize import curve_fit, least_squares
 
 from common.config import build
 from common.errors import ConfigError, InputError
-from core.plant.arm import Arm, ArmParams, ArmStep
+from core.plant.arm import (
+    N_SCAL,
+    N_STATE_ROWS,
+    SC_HALF_PLAY,
+    SC_PLAY_LAW,
+    SC_PROFILE_ACCELERATION,
+    SC_PROFILE_VELOCITY,
+    SC_SERVO_ALPHA,
+    SC_SERVO_MAX_STEP,
+    Arm,
+    ArmParams,
+    ArmStep,
+)
+
+def actuator_scalars(alpha: float, max_step: float, half_play: float = 0.0, play_law: int = 0,
+                     profile_velocity: float = 0.0, profile_acceleration: float = 0.0) -> np.ndarray:
+    """The packed scalars ``_actuators`` reads (the rest of the tick kernel's are left NaN: unread here)."""
+    scal = np.full(N_SCAL, np.nan)
+    scal[SC_SERVO_ALPHA], scal[SC_SERVO_MAX_STEP], scal[SC_HALF_PLAY], scal[SC_PLAY_LAW] = alpha, max_step, \
+        half_play, float(play_law)
+    scal[SC_PROFILE_VELOCITY], scal[SC_PROFILE_ACCELERATION] = profile_velocity, profile_acceleration
+    return scal
+
 
 QUIET = dict(param_jitter=0.0, servo_noise_rad=0.0, tracker_noise_position_m=0.0, tracker_noise_angle_rad=0.0)
 #: the arm these tests' closed forms are written for: an ideal drive over a full horn turn, starting at 0, the
@@ -44,9 +66,12 @@ def scheme(request) -> dict:
 
 @pytest.mark.parametrize("field, value", [
     ("length0_m", float("nan")), ("module1_mass_kg", -0.1), ("cable_stiffness_n_per_m", 0.0),
-    ("delay_ticks", 0), ("substeps", 0), ("param_jitter", 0.5), ("damping_ratio", 1.0),
+    ("transport_delay_ticks", 0), ("substeps", 0), ("param_jitter", 0.5), ("damping_ratio", 1.0),
     ("servo_upper_rad", -1.0), ("mount_position_m", (0.0, 0.0)), ("tracker_noise_position_m", -1e-3),
-    ("dt_s", float("inf")), ("delay_ticks", 2.0),
+    ("dt_s", float("inf")), ("transport_delay_ticks", 2.0),
+    # the lag chain: a negative tracker latency, a negative or non-finite profile
+    ("tracker_latency_ticks", -1), ("tracker_latency_ticks", 1.5), ("servo_profile_velocity_rad_per_s", -1.0),
+    ("servo_profile_acceleration_rad_per_s2", float("nan")),
     # the drive's mechanisms: a negative play (friction width), a servo speed limit or lag <= 0, an unknown law
     ("backlash_rad", -0.01), ("servo_rate_rad_per_s", 0.0), ("servo_tau_s", -0.03), ("drive_play", "coulomb"),
     ("cable_damping_ns_per_m", -1.0),
@@ -57,10 +82,10 @@ def test_params_validated(field, value):
 
 
 def test_params_build_from_mapping():
-    p = build(ArmParams, {"delay_ticks": 3, "mount_rotvec_rad": [0.0, 0.0, 0.0]})
-    assert p.delay_ticks == 3 and p.mount_rotvec_rad == (0.0, 0.0, 0.0)
-    with pytest.raises(ConfigError, match="delay_tick"):
-        build(ArmParams, {"delay_tick": 3})
+    p = build(ArmParams, {"transport_delay_ticks": 3, "mount_rotvec_rad": [0.0, 0.0, 0.0]})
+    assert p.transport_delay_ticks == 3 and p.mount_rotvec_rad == (0.0, 0.0, 0.0)
+    with pytest.raises(ConfigError, match="transport_delay_tick"):
+        build(ArmParams, {"transport_delay_tick": 3})
 
 
 def test_too_few_substeps_is_a_config_error():
@@ -188,7 +213,7 @@ def test_large_free_response_after_servo_release(scheme):
     arm = Arm(_quiet(**scheme))
     for _ in range(100):
         arm.step(np.array([1.5, 0, 0, 1.5, 0, 0]))
-    for _ in range(arm.delay_ticks + 50):  # servo back at 0 (rate limit, then the lag): motion is free
+    for _ in range(arm.dead_time_ticks + 50):  # servo back at 0 (rate limit, then the lag): motion is free
         arm.step(np.zeros(6))
     assert np.all(arm.servo_rad < 1e-9)
     energy = [arm.energy_j()]
@@ -251,7 +276,7 @@ def test_held_command_settles_at_the_static_equilibrium(scheme):
 def test_delay_is_exactly_d_ticks(delay, scheme):
     """A command change at tick k leaves x_1..x_{k+D-1} bit-identical and changes x_{k+D}."""
     k = 4
-    p = arm_params(delay_ticks=delay, **scheme)  # with noise and jitter: both arms share the seed
+    p = arm_params(transport_delay_ticks=delay, **scheme)  # with noise and jitter: both arms share the seed
     ref, arm = Arm(p, seed=5), Arm(p, seed=5)
     np.testing.assert_array_equal(ref.reset(), arm.reset())
     u0 = np.full(6, 0.0)
@@ -276,7 +301,7 @@ def test_servo_first_order_lag_is_exact(scheme):
     p = _quiet(**scheme)
     arm = Arm(p)
     du = 0.05
-    for _ in range(p.delay_ticks - 1):
+    for _ in range(p.transport_delay_ticks - 1):
         arm.step(np.full(6, du))
         np.testing.assert_array_equal(arm.servo_rad, 0.0)
     for n in range(1, 5):
@@ -497,13 +522,13 @@ def test_dahl_play_follows_its_closed_form(scheme):
 
     # the kernel alone, cycled: u = A sin(2 pi t), many small substeps
     amplitude = 0.3
-    state = np.zeros((7, 6))
+    state = np.zeros((N_STATE_ROWS, 6))
     wind = np.zeros(6)
     zeros, lower, upper = np.zeros(6), np.full(6, -10.0), np.full(6, 10.0)
     turns = []
     for n in range(1, 12001):  # six cycles: the start's transient decays by exp(-4 A / b) a cycle
         target = np.full(6, amplitude * math.sin(2 * math.pi * n / 2000))
-        _actuators(state, target, zeros, 1e-3, 1.0, 1e9, b, 1, lower, upper, wind)  # alpha 1: u = target
+        _actuators(state, target, zeros, 1e-3, actuator_scalars(1.0, 1e9, b, 1), lower, upper, wind)  # u = target
         if n % 2000 == 500 and n > 2000:  # u at +A after the first cycle
             turns.append(state[S_SERVO, 0] - state[S_WIND, 0])
     assert len(turns) == 5 and turns[-1] == pytest.approx(b * math.tanh(amplitude / b), rel=1e-6)
@@ -525,20 +550,20 @@ def test_servo_step_response_follows_its_loop_equation():
     from core.plant.arm import S_SERVO, _actuators
 
     tau, rate, h = 0.045, 4.8, 1e-3
-    alpha, max_step = 1.0 - math.exp(-h / tau), rate * h
+    scal = actuator_scalars(1.0 - math.exp(-h / tau), rate * h)
     zeros, lower, upper, wind = np.zeros(6), np.full(6, -10.0), np.full(6, 10.0), np.zeros(6)
 
-    state = np.zeros((7, 6))
+    state = np.zeros((N_STATE_ROWS, 6))
     target = np.full(6, 0.1)  # 0.1 / tau = 2.2 rad/s < 4.8: never rate limited
     for n in range(1, 201):
-        _actuators(state, target, zeros, h, alpha, max_step, 0.0, 0, lower, upper, wind)
+        _actuators(state, target, zeros, h, scal, lower, upper, wind)
         assert state[S_SERVO, 0] == pytest.approx(0.1 * (1.0 - math.exp(-n * h / tau)), rel=1e-12)
 
-    state = np.zeros((7, 6))
+    state = np.zeros((N_STATE_ROWS, 6))
     target = np.full(6, 1.0)
     ramp_end_s = (1.0 - rate * tau) / rate  # the error reaches rate * tau: the lag takes over
     for n in range(1, 401):
-        _actuators(state, target, zeros, h, alpha, max_step, 0.0, 0, lower, upper, wind)
+        _actuators(state, target, zeros, h, scal, lower, upper, wind)
         t = n * h
         if t <= ramp_end_s - 2 * h:
             assert state[S_SERVO, 0] == pytest.approx(rate * t, rel=1e-12)
@@ -546,3 +571,76 @@ def test_servo_step_response_follows_its_loop_equation():
             # exponential from the end of the ramp (within the one substep where the two laws hand over)
             expected = 1.0 - rate * tau * math.exp(-(t - ramp_end_s) / tau)
             assert state[S_SERVO, 0] == pytest.approx(expected, abs=rate * h * h / tau)
+
+
+# --- the lag chain: tracker latency, the servo's velocity profile, the lag cut -------------------------------------
+
+
+@pytest.mark.parametrize("latency", [1, 3])
+def test_tracker_latency_reports_the_pose_measured_that_many_ticks_earlier(latency, scheme):
+    """With L ticks of tracker latency the pose returned at tick k is, to the bit, the pose the arm without it
+    returned at tick k - L (the same seed: the same noise); before that, the pose measured at rest (reset's)."""
+    commands = [np.full(6, 0.3 * math.sin(0.2 * k)) for k in range(30)]
+    plain, late = Arm(arm_params(**scheme), seed=2), Arm(arm_params(tracker_latency_ticks=latency, **scheme), seed=2)
+    x0 = plain.reset()
+    np.testing.assert_array_equal(late.reset(), x0)
+    sent = [plain.step(u) for u in commands]
+    got = [late.step(u) for u in commands]
+    for k, step in enumerate(got):
+        np.testing.assert_array_equal(step.pose, sent[k - latency].pose if k >= latency else x0)
+        np.testing.assert_array_equal(step.true_pose, sent[k].true_pose)  # the truth is the arm's now
+    assert late.dead_time_ticks == late.params.transport_delay_ticks + latency
+
+
+def test_dead_time_is_transport_plus_latency_and_the_lag_cut_leaves_one_tick():
+    p = ArmParams(transport_delay_ticks=7, tracker_latency_ticks=6, servo_tau_s=0.35)
+    assert p.dead_time_ticks == 13
+    assert p.whole_lag_ticks == 13 + 18  # 0.35 s of servo loop: its mean delay, 17.5 ticks, rounded
+    cut = p.lag_cut()
+    assert (cut.transport_delay_ticks, cut.tracker_latency_ticks, cut.dead_time_ticks) == (1, 0, 1)
+    assert cut.servo_tau_s == p.servo_tau_s  # the servo's own loop is not a delay: it stays
+
+
+def _trapezoid(t: float, goal: float, v_max: float, a_max: float) -> float:
+    """Closed form of a rest-to-rest trapezoidal move of ``goal`` (> v_max^2 / a_max, so it cruises)."""
+    t1 = v_max / a_max
+    t_total = goal / v_max + t1
+    if t <= t1:
+        return 0.5 * a_max * t * t
+    if t <= t_total - t1:
+        return 0.5 * a_max * t1 * t1 + v_max * (t - t1)
+    if t <= t_total:
+        return goal - 0.5 * a_max * (t_total - t) ** 2
+    return goal
+
+
+def test_servo_profile_is_the_trapezoid_of_its_velocity_and_acceleration():
+    """Dynamixel's profile (``_profile_step``): from rest, a step of the goal is reached along the trapezoid of the
+    profile velocity and acceleration - accelerate at A to V, cruise, brake at A onto the goal - within the
+    substep's discretisation (a few A h^2 per braking step); a goal changed mid-move keeps the velocity
+    continuous (velocity override: no step larger than A h)."""
+    from core.plant.arm import S_PROFILE_POSITION, S_PROFILE_VELOCITY, S_SERVO, _actuators
+
+    h, v_max, a_max, goal = 1e-4, 2.0, 10.0, 1.0
+    scal = actuator_scalars(1.0, 1e9, profile_velocity=v_max, profile_acceleration=a_max)  # alpha 1: u = goal
+    zeros, lower, upper, wind = np.zeros(6), np.full(6, -10.0), np.full(6, 10.0), np.zeros(6)
+    state = np.zeros((N_STATE_ROWS, 6))
+    worst, v_prev = 0.0, 0.0
+    for n in range(1, 9001):  # 0.9 s: the move takes 0.7 s
+        _actuators(state, np.full(6, goal), zeros, h, scal, lower, upper, wind)
+        worst = max(worst, abs(state[S_PROFILE_POSITION, 0] - _trapezoid(n * h, goal, v_max, a_max)))
+        assert abs(state[S_PROFILE_VELOCITY, 0] - v_prev) <= a_max * h * (1 + 1e-12)
+        assert abs(state[S_PROFILE_VELOCITY, 0]) <= v_max * (1 + 1e-12)
+        v_prev = state[S_PROFILE_VELOCITY, 0]
+        assert state[S_SERVO, 0] == state[S_PROFILE_POSITION, 0]  # the position loop follows the profile
+    assert worst < 5e-4  # of a 1 rad move
+    assert state[S_PROFILE_POSITION, 0] == pytest.approx(goal, abs=1e-9) and state[S_PROFILE_VELOCITY, 0] == 0.0
+    # velocity override: reverse the goal while cruising; the velocity turns at A, never jumps
+    state = np.zeros((N_STATE_ROWS, 6))
+    v_prev = 0.0
+    for n in range(1, 6001):
+        _actuators(state, np.full(6, goal if n < 3000 else -goal), zeros, h, scal, lower, upper, wind)
+        assert abs(state[S_PROFILE_VELOCITY, 0] - v_prev) <= a_max * h * (1 + 1e-12)
+        v_prev = state[S_PROFILE_VELOCITY, 0]
+    assert v_prev < 0.0  # on its way to the new goal
+

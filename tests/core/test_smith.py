@@ -15,12 +15,12 @@ D = 7
 
 
 def _params(method: str = "ldn3") -> PredictorParams:
-    return replace(PredictorParams(), features=FeatureParams(method=method))
+    return replace(PredictorParams(), horizon_ticks=D, features=FeatureParams(method=method))
 
 
 def test_training_pair_alignment_tick_by_tick():
     """The pair formed at tick k is exactly (z_{k-D}, N_y (x_k - x_{k-D})) with the z buffered at k-D."""
-    pred = LearnedSmithPredictor(_params("hist3"), n_servos=6, delay_ticks=D, dt_s=0.02)
+    pred = LearnedSmithPredictor(_params("hist3"), n_servos=6, dt_s=0.02)
     scale = np.asarray(pred.params.normalisation.target_scale)
     rng = np.random.default_rng(1)
     zs, xs = {}, {}
@@ -42,7 +42,7 @@ def test_training_pair_alignment_tick_by_tick():
 
 
 def test_pairs_only_from_ticks_exactly_d_apart_across_a_gap():
-    pred = LearnedSmithPredictor(_params("hist3"), n_servos=6, delay_ticks=D, dt_s=0.02)
+    pred = LearnedSmithPredictor(_params("hist3"), n_servos=6, dt_s=0.02)
     ticks = [0, 1, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12, 13]  # tick 4 missing
     got = {}
     for k in ticks:
@@ -56,7 +56,7 @@ def test_pairs_only_from_ticks_exactly_d_apart_across_a_gap():
 
 
 def test_untrained_prediction_is_zero_and_bad_input_rejected():
-    pred = LearnedSmithPredictor(_params(), n_servos=6, delay_ticks=D, dt_s=0.02)
+    pred = LearnedSmithPredictor(_params(), n_servos=6, dt_s=0.02)
     p = pred.step(0, np.zeros(6), np.zeros(6), np.zeros(6))
     assert not p.trained and np.all(p.correction == 0) and np.all(p.variance > 0)
     with pytest.raises(InputError):
@@ -115,7 +115,7 @@ def test_prequential_modelling_error_well_below_no_pred(method):
         krlst=replace(params.krlst, length_scale=5.0, forgetting=0.999),
         normalisation=replace(params.normalisation, pose_scale=(0.02,), velocity_scale=(0.05,), feature_scale=(1.0,)),
     )
-    pred = LearnedSmithPredictor(params, n_servos=6, delay_ticks=D, dt_s=0.02)
+    pred = LearnedSmithPredictor(params, n_servos=6, dt_s=0.02)
     x, x_prev, u_prev = np.zeros(6), np.zeros(6), np.zeros(6)
     xs, ys = [], []
     for k in range(n):

@@ -77,8 +77,9 @@ def test_with_keys_refuses_to_replace_a_value_someone_set():
     with pytest.raises(ConfigError, match="controller.stsmc.k1"):
         with_keys(set_by_user, {"controller.stsmc.k1": (2.0,)}, by="a search")
     # a named variant beside the configured run (ideal-loop's delay-cut column) is allowed, and typed
-    cut = with_keys(load_run_config([], ["arm.delay_ticks=5"]), {"arm.delay_ticks": 1}, by="cut", variant=True)
-    assert cut.arm.delay_ticks == 1
+    cut = with_keys(load_run_config([], ["arm.transport_delay_ticks=5"]), {"arm.transport_delay_ticks": 1}, by="cut",
+                    variant=True)
+    assert cut.arm.transport_delay_ticks == 1
     assert with_keys(shipped, {"controller.stsmc.k1": [2]}, by="x").controller.stsmc.k1 == (2.0,)
     with pytest.raises(ConfigError, match="unknown config key arm.substep"):
         with_keys(shipped, {"arm.substep": 3}, by="x")
@@ -186,7 +187,7 @@ def test_ideal_loop_takes_the_files_law_and_refuses_what_it_sets(tmp_path):
     from experiments.ideal_loop import ArmLoop, IdealLoop, loops_from_args
 
     law = _toml(tmp_path, "law.toml", "[controller.stsmc]\nk2 = [0.5]\ndiscretisation = \"implicit\"\n"
-                                      "[arm]\ndelay_ticks = 5\n[protocol]\nduration_s = 30.0\n")
+                                      "[arm]\ntransport_delay_ticks = 5\n[protocol]\nduration_s = 30.0\n")
     loops = loops_from_args(_ideal_args(["--config", law, "--gammas", "2", "--input-ratios", "1"]))
     assert loops == [IdealLoop(gamma_per_s=2.0, input_ratio=1.0, k2=0.5, discretisation="implicit", delay_ticks=5,
                                duration_s=30.0)]

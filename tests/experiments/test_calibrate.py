@@ -332,7 +332,7 @@ def test_model_per_arm_identifies_each_distinct_arm_once(tmp_path: Path):
     assert c != a and models.identified == 2
     recipe_arm = load_run_config((), ("arm.bending_stiffness_nm_per_rad=0.4", *MODEL_RECIPE_OVERRIDES)).arm
     assert recipe_arm.backlash_rad == 0 and recipe_arm.damping_ratio == 0.1
-    np.testing.assert_array_equal(SindyModel.load(c).coefficients, identify_arm(recipe_arm, short).model.coefficients)
+    np.testing.assert_array_equal(SindyModel.load(c).coefficients, identify_arm(recipe_arm, short, shift_ticks=7).model.coefficients)
     assert not np.array_equal(SindyModel.load(a).coefficients, SindyModel.load(c).coefficients)
 
 
@@ -487,15 +487,17 @@ def test_a_study_of_other_settings_is_refused_before_any_run(tmp_path: Path, cap
 
 def test_target_figure_is_the_worst_rule_in_its_band():
     """The ``target`` objective by hand: each rule's value over its bound, the largest wins; <= 1 only when
-    every cell is within 20 %, every spread within 3x the paper's and the low/medium paths round."""
+    every cell is within 20 %, every spread within 3x the paper's, the low/medium paths round, and with the dead
+    time cut the high gain keeps at most half its stable error and the low gain changes by less than 25 %."""
     import math
-
 
     paper = {(g, p): 10.0 for g in ("low", "medium", "high") for p in ("transient", "stable")}
     paper_std = {k: 1.0 for k in paper}
-    cells = {k: (10.0, 1.0, 20) for k in paper}
+    # the cut rows: high at 0.2 of its error (0.4 of the bound), low 5 % lower (0.2 of the bound)
+    cut = {("high~cut", "stable"): (2.0, 0.1, 20), ("low~cut", "stable"): (9.5, 0.1, 20)}
+    cells = {**{k: (10.0, 1.0, 20) for k in paper}, **cut}
     round_paths = {"low": 0.04, "medium": 0.04, "high": 0.3}  # high's roundness is not a rule
-    assert target_figure(cells, round_paths, paper, paper_std) == pytest.approx(max(1.0 / 3.0, 0.5))
+    assert target_figure(cells, round_paths, paper, paper_std) == pytest.approx(max(1.0 / 3.0, 0.5, 0.4, 0.2))
     off = {**cells, ("medium", "stable"): (13.0, 1.0, 20)}  # +30 %: 1.5 bands
     assert target_figure(off, round_paths, paper, paper_std) == pytest.approx(1.5)
     spread = {**cells, ("high", "stable"): (10.0, 4.5, 20)}  # 4.5 > 3 x 1.0
@@ -504,3 +506,11 @@ def test_target_figure_is_the_worst_rule_in_its_band():
     assert target_figure(cells, triangle, paper, paper_std) == pytest.approx(0.18 / 0.08)
     assert target_figure({**cells, ("low", "stable"): (math.nan, 0.0, 20)}, round_paths, paper, paper_std) == math.inf
     assert target_figure(cells, {"low": 0.04}, paper, paper_std) == math.inf  # medium's roundness missing
+    # the lag-cut rule: the delay does not make the high gain fail (0.8 of its error kept: 1.6 bounds), or the low
+    # gain is the delay's (40 % lower with the cut: 1.6 bounds); without the cut rows the figure is inf
+    assert target_figure({**cells, ("high~cut", "stable"): (8.0, 0.1, 20)}, round_paths, paper, paper_std) \
+        == pytest.approx(1.6)
+    assert target_figure({**cells, ("low~cut", "stable"): (6.0, 0.1, 20)}, round_paths, paper, paper_std) \
+        == pytest.approx(1.6)
+    assert target_figure({k: v for k, v in cells.items() if k not in cut}, round_paths, paper, paper_std) \
+        == math.inf

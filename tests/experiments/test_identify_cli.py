@@ -55,7 +55,7 @@ def excitation(config):
 
 
 def _save_trace(path, x, u, config):
-    tr = Trace.allocate(x.shape[0], {"dt_s": config.arm.dt_s, "delay_ticks": config.arm.delay_ticks})
+    tr = Trace.allocate(x.shape[0], {"dt_s": config.arm.dt_s, "horizon_ticks": config.predictor.horizon_ticks})
     tr.pose, tr.applied_rad, tr.command_rad = x, u, u.copy()
     return tr.save(path)
 
@@ -79,7 +79,7 @@ def _identify(capsys, *argv) -> tuple[int, dict | None, str]:
 # ------------------------------------------------------------------------------------------- equivalence
 def test_recording_gives_the_model_of_exciting_the_arm(tmp_path, capsys, config, excitation):
     x, u = excitation
-    direct = identify_arm(config.arm, PARAMS).model
+    direct = identify_arm(config.arm, PARAMS, shift_ticks=config.predictor.horizon_ticks).model
     scale = np.abs(direct.coefficients).max()
 
     rc, summary, _ = _identify(capsys, "--recording", str(_save_trace(tmp_path / "exc.npz", x, u, config)),
@@ -89,14 +89,14 @@ def test_recording_gives_the_model_of_exciting_the_arm(tmp_path, capsys, config,
     np.testing.assert_allclose(from_trace.coefficients, direct.coefficients, rtol=0, atol=1e-9 * scale)
     for name in ("x_ref", "x_scale", "u_ref", "u_scale"):
         np.testing.assert_allclose(getattr(from_trace, name), getattr(direct, name), rtol=1e-12)
-    assert (from_trace.dt_s, from_trace.delay_ticks) == (config.arm.dt_s, config.arm.delay_ticks)
+    assert (from_trace.dt_s, from_trace.delay_ticks) == (config.arm.dt_s, config.predictor.horizon_ticks)
     assert "exc.npz" in from_trace.provenance
 
     rc, _, _ = _identify(capsys, "--recording", str(_save_mcap(tmp_path / "exc.mcap", x, u)),
                          "--out", str(tmp_path / "from_mcap.json"))
     assert rc == 0
     from_mcap = SindyModel.load(tmp_path / "from_mcap.json")
-    state, inputs, rate, _ = aligned_rows(x, u, config.arm.dt_s, config.arm.delay_ticks, PARAMS.smoothing_window, 3)
+    state, inputs, rate, _ = aligned_rows(x, u, config.arm.dt_s, config.predictor.horizon_ticks, PARAMS.smoothing_window, 3)
     diff = from_mcap.xdot_batch(state, inputs) - direct.xdot_batch(state, inputs)
     assert np.sqrt(np.mean(diff**2)) < 1e-6 * np.sqrt(np.mean(rate**2))
 

@@ -12,7 +12,7 @@ import pytest
 from common import messages as m
 from common.errors import ConfigError, RecordingError
 from common.topics import Topics
-from core.run.config import RunConfig
+from core.run.config import RunConfig, load_run_config
 from core.run.trace import Trace
 from deploy.cli import main
 from experiments.recordings import load_recording
@@ -30,7 +30,7 @@ def _signals(n: int = N, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _save_trace(path, pose, applied, meta=None):
-    tr = Trace.allocate(pose.shape[0], {"dt_s": 0.02, "delay_ticks": 7} if meta is None else meta)
+    tr = Trace.allocate(pose.shape[0], {"dt_s": 0.02, "horizon_ticks": 7} if meta is None else meta)
     tr.pose = pose
     tr.applied_rad = applied
     tr.command_rad[:] = applied
@@ -55,18 +55,21 @@ def _save_mcap(path, pose, applied, *, robot="sim0", first_tick=0, skip_pose=(),
 # ------------------------------------------------------------------------------------------- good files
 def test_trace_loads_exactly_with_its_own_timing(tmp_path):
     pose, applied = _signals()
-    path = _save_trace(tmp_path / "run.npz", pose, applied, {"dt_s": 0.01, "delay_ticks": 5})
+    path = _save_trace(tmp_path / "run.npz", pose, applied, {"dt_s": 0.01, "horizon_ticks": 5})
     rec = load_recording(path, config=CONFIG)
     np.testing.assert_array_equal(rec.pose, pose)
     np.testing.assert_array_equal(rec.applied_rad, applied)
     np.testing.assert_array_equal(rec.u_init_rad, applied[0])
-    assert (rec.dt_s, rec.delay_ticks) == (0.01, 5)  # the trace's meta, not the config's 0.02 / 7
+    # the trace's tick, not the config's 0.02; the horizon is the config's (what the recording is used for)
+    assert (rec.dt_s, rec.horizon_ticks) == (0.01, CONFIG.predictor.horizon_ticks)
+    other = load_recording(path, config=load_run_config([], ["predictor.horizon_ticks=9"]))
+    assert other.horizon_ticks == 9
 
 
 def test_trace_without_timing_meta_takes_the_config(tmp_path):
     pose, applied = _signals()
     rec = load_recording(_save_trace(tmp_path / "run.npz", pose, applied, {}), config=CONFIG)
-    assert (rec.dt_s, rec.delay_ticks) == (CONFIG.arm.dt_s, CONFIG.arm.delay_ticks)
+    assert (rec.dt_s, rec.horizon_ticks) == (CONFIG.arm.dt_s, CONFIG.predictor.horizon_ticks)
 
 
 def test_mcap_equals_the_trace_of_the_same_signals(tmp_path):
@@ -77,7 +80,7 @@ def test_mcap_equals_the_trace_of_the_same_signals(tmp_path):
     np.testing.assert_array_equal(a.applied_rad, applied)
     np.testing.assert_allclose(a.pose, b.pose, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(a.u_init_rad, b.u_init_rad)
-    assert (a.dt_s, a.delay_ticks) == (b.dt_s, b.delay_ticks) == (0.02, 7)
+    assert (a.dt_s, a.horizon_ticks) == (b.dt_s, b.horizon_ticks) == (0.02, 7)
 
 
 def test_mcap_holds_a_missing_applied_command_and_starts_at_the_first_complete_tick(tmp_path):
@@ -165,9 +168,12 @@ def test_too_short_and_bad_timing(tmp_path):
     pose, applied = _signals()
     with pytest.raises(RecordingError, match="need at least 500"):
         load_recording(_save_trace(tmp_path / "run.npz", pose, applied), config=CONFIG, min_ticks=500)
-    with pytest.raises(RecordingError, match="delay_ticks must be an integer >= 1"):
-        load_recording(_save_trace(tmp_path / "d.npz", pose, applied, {"dt_s": 0.02, "delay_ticks": 0}),
-                       config=CONFIG)
+    with pytest.raises(RecordingError, match="dt_s must be a positive number"):
+        load_recording(_save_trace(tmp_path / "d.npz", pose, applied, {"dt_s": 0.0}), config=CONFIG)
+    # a long horizon needs a longer recording: 4 D + 1 ticks
+    with pytest.raises(RecordingError, match="need at least 121"):
+        load_recording(_save_trace(tmp_path / "run.npz", pose[:100], applied[:100]),
+                       config=load_run_config([], ["predictor.horizon_ticks=30"]))
 
 
 def test_mcap_missing_topics(tmp_path):
@@ -219,7 +225,7 @@ def test_a_trace_as_a_table_holds_every_signal_by_tick():
     from experiments.recordings import trace_frame
 
     pose, applied = _signals(20)
-    tr = Trace.allocate(20, {"dt_s": 0.02, "delay_ticks": 7})
+    tr = Trace.allocate(20, {"dt_s": 0.02, "horizon_ticks": 7})
     tr.t_s[:] = np.arange(20) * 0.02
     tr.pose, tr.applied_rad = pose, applied
     frame = trace_frame(tr)

@@ -94,7 +94,7 @@ def synthetic_trace(method: str, gain: str, seed: int, duration_s: float, transi
             "seed": seed,
             "duration_s": duration_s,
             "dt_s": DT_S,
-            "delay_ticks": DELAY_TICKS,
+            "horizon_ticks": DELAY_TICKS,
             "transient_end_s": transient_end_s,
         },
     )

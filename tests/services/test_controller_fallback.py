@@ -246,7 +246,7 @@ def test_params_are_validated_and_load_from_their_own_table(tmp_path):
             ControllerServiceParams(**bad)
     toml = tmp_path / "run.toml"
     toml.write_text("[controller_service]\nvariance_gate = true\n[sim_service]\nwatchdog_s = 0.2\n"
-                    "[arm]\ndelay_ticks = 7\n")
+                    "[arm]\ntransport_delay_ticks = 7\n")
     tables = read_tables([toml], ["controller_service.max_position_std_m=0.02"])
     own = build_table(tables, "controller_service", ControllerServiceParams)
     assert own == ControllerServiceParams(variance_gate=True, max_position_std_m=0.02)

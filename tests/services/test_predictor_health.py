@@ -32,10 +32,10 @@ CONFIG = load_run_config([], [])
 
 
 def make(method: str = "ldn3", **norm) -> LearnedSmithPredictor:
-    params = replace(PredictorParams(), features=FeatureParams(method=method))
+    params = replace(PredictorParams(), horizon_ticks=D, features=FeatureParams(method=method))
     if norm:
         params = replace(params, normalisation=replace(NormalisationParams(), **norm))
-    return LearnedSmithPredictor(params, n_servos=6, delay_ticks=D, dt_s=DT)
+    return LearnedSmithPredictor(params, n_servos=6, dt_s=DT)
 
 
 def inputs(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

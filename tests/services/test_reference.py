@@ -52,7 +52,7 @@ def states(sent: list[tuple[str, bytes]]) -> dict[int, msg.ControllerState]:
 
 def tracking_rms_mm(sent, config, seed) -> float:
     meta = {"method": "baseline", "gain": "medium", "seed": seed, "transient_end_s": 4.0}
-    trace = trace_from_messages(sent, topics=TOPICS, meta=meta, delay_ticks=config.arm.delay_ticks, dt_s=DT)
+    trace = trace_from_messages(sent, topics=TOPICS, meta=meta, horizon_ticks=config.predictor.horizon_ticks, dt_s=DT)
     e = (trace.pose[:, :2] - trace.reference[:, :2]) * 1e3
     return float(np.sqrt(np.mean(np.sum(e[200:] ** 2, axis=1))))  # the circle: after the 4 s build-up
 

@@ -28,7 +28,7 @@ def run_on_memory_bus(config, method: str, gain: str, seed: int):
     messages, services = run_lockstep(config, makers, topics=topics, seed=seed)
     meta = {"method": method, "gain": gain, "seed": seed, "transient_end_s": 22.3}
     return trace_from_messages(messages, topics=topics, meta=meta,
-                               delay_ticks=config.arm.delay_ticks, dt_s=config.arm.dt_s), services
+                               horizon_ticks=config.predictor.horizon_ticks, dt_s=config.arm.dt_s), services
 
 
 @pytest.mark.parametrize("method", ["baseline", "ldn3"])
@@ -70,7 +70,7 @@ def test_trace_leaves_out_the_ticks_after_the_run():
         items.append((topics.controller_state, msg.encode(
             msg.ControllerState(k, 0, reference=x, error=np.zeros(6), predicted_pose=x, mode="baseline"))))
     meta = {"method": "baseline", "gain": "low", "seed": 0, "transient_end_s": 22.3}
-    kwargs = dict(topics=topics, meta=meta, delay_ticks=2, dt_s=0.02, allow_gaps=True)
+    kwargs = dict(topics=topics, meta=meta, horizon_ticks=2, dt_s=0.02, allow_gaps=True)
     assert len(trace_from_messages(items, **kwargs)) == 6
     cut = trace_from_messages(items, **kwargs, max_ticks=5)
     assert len(cut) == 5

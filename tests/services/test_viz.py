@@ -433,7 +433,7 @@ def test_logger_restart_clears_the_pairing_buffers():
 
 def make_trace(run: dict[str, np.ndarray]) -> Trace:
     n = len(run["pose"])
-    trace = Trace.allocate(n, meta={"method": "ldn3", "gain": "medium", "delay_ticks": D})
+    trace = Trace.allocate(n, meta={"method": "ldn3", "gain": "medium", "horizon_ticks": D})
     trace.t_s[:] = np.arange(n) * DT
     trace.pose[:] = run["pose"]
     trace.reference[:] = run["reference"]
