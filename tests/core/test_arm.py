@@ -26,6 +26,7 @@ from core.plant.arm import (
     ArmStep,
 )
 
+
 def actuator_scalars(alpha: float, max_step: float, half_play: float = 0.0, play_law: int = 0,
                      profile_velocity: float = 0.0, profile_acceleration: float = 0.0) -> np.ndarray:
     """The packed scalars ``_actuators`` reads (the rest of the tick kernel's are left NaN: unread here)."""
