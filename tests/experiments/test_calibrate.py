@@ -332,7 +332,8 @@ def test_model_per_arm_identifies_each_distinct_arm_once(tmp_path: Path):
     assert c != a and models.identified == 2
     recipe_arm = load_run_config((), ("arm.bending_stiffness_nm_per_rad=0.4", *MODEL_RECIPE_OVERRIDES)).arm
     assert recipe_arm.backlash_rad == 0 and recipe_arm.damping_ratio == 0.1
-    np.testing.assert_array_equal(SindyModel.load(c).coefficients, identify_arm(recipe_arm, short, shift_ticks=7).model.coefficients)
+    np.testing.assert_array_equal(SindyModel.load(c).coefficients,
+                                  identify_arm(recipe_arm, short, shift_ticks=7).model.coefficients)
     assert not np.array_equal(SindyModel.load(a).coefficients, SindyModel.load(c).coefficients)
 
 

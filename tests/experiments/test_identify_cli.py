@@ -96,7 +96,8 @@ def test_recording_gives_the_model_of_exciting_the_arm(tmp_path, capsys, config,
                          "--out", str(tmp_path / "from_mcap.json"))
     assert rc == 0
     from_mcap = SindyModel.load(tmp_path / "from_mcap.json")
-    state, inputs, rate, _ = aligned_rows(x, u, config.arm.dt_s, config.predictor.horizon_ticks, PARAMS.smoothing_window, 3)
+    state, inputs, rate, _ = aligned_rows(x, u, config.arm.dt_s, config.predictor.horizon_ticks,
+                                          PARAMS.smoothing_window, 3)
     diff = from_mcap.xdot_batch(state, inputs) - direct.xdot_batch(state, inputs)
     assert np.sqrt(np.mean(diff**2)) < 1e-6 * np.sqrt(np.mean(rate**2))
 
