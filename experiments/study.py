@@ -47,6 +47,7 @@ from typing import Any
 
 from common.config import add_config_arguments
 from common.errors import ConfigError, RecordingError
+from core.run.flags import add_run_flags
 from experiments.engine import Engine, TaskLost, add_engine_arguments, open_engine, warm_closed_loop
 
 log = logging.getLogger(__name__)
@@ -424,6 +425,7 @@ def add_study_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"gains to run (default all: {' '.join(GAINS)})",
     )
     add_engine_arguments(parser)
+    add_run_flags(parser, ("horizon",))
     parser.add_argument(
         "--duration",
         type=float,

@@ -222,7 +222,7 @@ def _sha256(path: Path) -> str:
 # ------------------------------------------------------------------------------------------ CLI
 def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", metavar="RECORDING", help="a trace (.npz) or a bus recording (.mcap)")
-    add_run_flags(parser, ("method",))
+    add_run_flags(parser, ("method", "horizon"))
     parser.add_argument("--budget", type=int, default=None, metavar="N",
                         help="KRLST dictionary size M, fixed during the search (default: the config's)")
     parser.add_argument("--tune-budget", action="store_true", help="let the search vary M as well")

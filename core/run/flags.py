@@ -1,5 +1,5 @@
-"""The command-line flags of a run - ``--method``, ``--gain``, ``--trajectory``, ``--duration`` - as aliases of
-their config keys (:mod:`core.run.config`), shared by every command that runs or serves a run.
+"""The command-line flags of a run - ``--method``, ``--gain``, ``--trajectory``, ``--duration``, ``--horizon`` - as
+aliases of their config keys (:mod:`core.run.config`), shared by every command that runs or serves a run.
 
 A flag left out leaves its key to the config files and ``--set``; a flag given becomes ``--set`` overrides
 appended after the user's (:func:`common.config.alias_overrides`), so it wins over the files, and a flag and a
@@ -21,7 +21,9 @@ from core.run.config import GAIN_CHOICES, METHOD_CHOICES, RunConfig, gain_settin
 
 T = TypeVar("T")
 
-FLAGS = ("method", "gain", "trajectory", "duration")
+FLAGS = ("method", "gain", "trajectory", "duration", "horizon")
+#: ``--horizon whole-lag``: the predictor's horizon set to the arm's whole lag (``ArmParams.whole_lag_ticks``)
+WHOLE_LAG = "whole-lag"
 
 
 def add_run_flags(parser: argparse.ArgumentParser, flags: Iterable[str] = FLAGS) -> None:
@@ -41,6 +43,11 @@ def add_run_flags(parser: argparse.ArgumentParser, flags: Iterable[str] = FLAGS)
     if "duration" in flags:
         parser.add_argument("--duration", type=float, default=None, metavar="S",
                             help="run length in s; alias of protocol.duration_s (default: the config's, 60)")
+    if "horizon" in flags:
+        parser.add_argument("--horizon", default=None, metavar="TICKS|whole-lag",
+                            help="the predictor's horizon in ticks, or whole-lag: the simulated arm's whole "
+                            "input-output lag (arm.whole_lag_ticks: a Smith predictor that knew it); alias of "
+                            "predictor.horizon_ticks (default: the config's, 7 = the paper's 0.14 s)")
 
 
 def add_seed_argument(parser: argparse.ArgumentParser) -> None:
@@ -64,7 +71,25 @@ def flag_settings(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     duration = getattr(args, "duration", None)
     if duration is not None:
         out[f"--duration {duration:g}"] = {"protocol.duration_s": float(duration)}
+    horizon = getattr(args, "horizon", None)
+    if horizon is not None:
+        out[f"--horizon {horizon}"] = {"predictor.horizon_ticks": horizon_ticks(args, horizon)}
     return out
+
+
+def horizon_ticks(args: argparse.Namespace, horizon: str | int) -> int:
+    """The ticks ``--horizon`` stands for: a whole number, or the arm's whole lag under the rest of the config
+    (``whole-lag``: read from ``--config`` and ``--set`` without the flag)."""
+    if str(horizon) == WHOLE_LAG:
+        arm = run_config(cfg.read_tables(getattr(args, "config", []), getattr(args, "overrides", []))).arm
+        return arm.whole_lag_ticks
+    try:
+        ticks = int(str(horizon))
+    except ValueError:
+        raise ConfigError(f"--horizon {horizon!r}: a number of ticks or {WHOLE_LAG}") from None
+    if ticks < 1:
+        raise ConfigError(f"--horizon {horizon!r}: at least one tick")
+    return ticks
 
 
 def run_overrides(args: argparse.Namespace) -> list[str]:

@@ -314,6 +314,7 @@ class PredictorService(Service):
         return {
             "service": self.name,
             "method": self.method,
+            "horizon_ticks": self.predictor.horizon_ticks,
             "lockstep": self.lockstep,
             "answered": self.answered,
             "last_tick": self.join.last_tick,
@@ -345,7 +346,7 @@ class PredictorService(Service):
 
 def add_predictor_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
-    add_run_flags(parser, ("method",))
+    add_run_flags(parser, ("method", "horizon"))
     parser.add_argument("--snapshot", default=None, metavar="PATH",
                         help="resume from this snapshot if it exists, and keep writing the learned "
                         "state to it")

@@ -336,3 +336,62 @@ def test_training_queue_is_bounded_when_the_worker_falls_behind():
     stalled.set()
     b.svc.close()
     assert b.svc.status()["pairs_dropped"] == b.svc.pairs_dropped
+
+
+# --- the horizon: the predictor's own key ------------------------------------------------------------------------
+
+
+def test_the_horizon_reaches_the_predictor_service_without_an_arm_table(tmp_path):
+    """predictor.horizon_ticks is read by the predictor service from a config that has no [arm] table at all (a
+    robot's), and the simulated arm's lag chain does not move it: its training pairs are (z_{k-H}, x_k - x_{k-H})
+    and its LDN window H dt, checked against a twin predictor built with that horizon."""
+    from deploy.cli import build_parser
+    from services.predictor.service import PredictorServiceParams as ServiceParams
+
+    robot = tmp_path / "robot.toml"
+    robot.write_text("[predictor]\nhorizon_ticks = 9\n")
+    args = build_parser("predictor").parse_args(["predictor", "--config", str(robot), "--method", "ldn3"])
+    from core.run.flags import load_run_and_table
+
+    config, params = load_run_and_table(args, "predictor_service", ServiceParams)
+    assert config.predictor.horizon_ticks == 9
+    hub = MemoryHub()
+    svc = PredictorService(MemoryBus(hub), config, lockstep=True, topics=Topics("hz"), params=params)
+    assert svc.status()["horizon_ticks"] == 9
+    assert svc.predictor.features._bank.params.theta_s == pytest.approx(9 * config.arm.dt_s)
+    twin = LearnedSmithPredictor(config.predictor, n_servos=6, dt_s=config.arm.dt_s)
+    twin.reset(np.full(6, config.arm.initial_command_rad))
+    pairs = []
+    for k in range(12):
+        x, v, u = inputs(k)
+        _z, pair = twin.prepare(k, x, v, u)
+        pairs.append(pair)
+    assert [p is None for p in pairs] == [k < 9 for k in range(12)]  # the first pair at tick 9 = H
+    # the arm's lag chain is the arm's: a longer transport leaves the predictor's horizon alone
+    args = build_parser("predictor").parse_args(["predictor", "--config", str(robot), "--method", "ldn3",
+                                                  "--set", "arm.transport_delay_ticks=20"])
+    assert load_run_and_table(args, "predictor_service", ServiceParams)[0].predictor.horizon_ticks == 9
+
+
+@pytest.mark.parametrize("overrides, key", [
+    (["predictor.horizon_ticks=0"], "predictor.horizon_ticks"),
+    (["predictor.horizon_ticks=64"], "predictor.horizon_ticks"),  # the buffer keeps 64 ticks: H must be shorter
+    (["predictor.horizon_ticks=20", "predictor.buffer_ticks=16"], "predictor.buffer_ticks"),
+    (["predictor.horizon_ticks=2.5"], "predictor.horizon_ticks"),
+    (["arm.transport_delay_ticks=0"], "transport_delay_ticks"),
+    (["arm.tracker_latency_ticks=-1"], "tracker_latency_ticks"),
+    (["arm.servo_tau_s=-0.1"], "servo_tau_s"),
+])
+def test_an_ill_posed_lag_or_horizon_is_a_config_error_naming_the_key(overrides, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_run_config([], overrides)
+
+
+def test_a_snapshot_of_the_horizon_under_its_earlier_name_still_loads():
+    pred = make()
+    run(pred, range(30))
+    state = pred.state_dict()
+    state["delay_ticks"] = state.pop("horizon_ticks")
+    fresh = make()
+    fresh.load_state_dict(state)
+    states_equal(fresh.state_dict(), pred.state_dict())
