@@ -204,7 +204,7 @@ class Evaluator:
         for i, j in enumerate(jobs):
             try:
                 if (j.overrides, j.lag_cut) not in configs:
-                    config = load_run_config(self.config_paths, (*self.base_overrides, *j.overrides))
+                    config = load_run_config(self.config_paths, trial_overrides(self.base_overrides, j.overrides))
                     if j.lag_cut:
                         config = lag_cut_config(config)
                     configs[(j.overrides, j.lag_cut)] = (config, self._model(config.model.resolved()))
@@ -223,6 +223,13 @@ class Evaluator:
             if row is not None and j.lag_cut:
                 row["gain"] = lag_cut_label(j.gain)
         return [r for r in rows if r is not None]
+
+
+def trial_overrides(base_overrides: Sequence[str], overrides: Sequence[str]) -> list[str]:
+    """A trial's ``--set`` lines over the base's: a key the trial sets (a ``--param``) takes the trial's value, and
+    its ``--set`` among the base overrides is only where the search started (trial 0's value), not a second value."""
+    searched = {o.split("=", 1)[0].strip() for o in overrides}
+    return [*(o for o in base_overrides if o.split("=", 1)[0].strip() not in searched), *overrides]
 
 
 def lag_cut_config(config: Any) -> Any:

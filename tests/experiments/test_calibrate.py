@@ -515,3 +515,17 @@ def test_target_figure_is_the_worst_rule_in_its_band():
         == pytest.approx(1.6)
     assert target_figure({k: v for k, v in cells.items() if k not in cut}, round_paths, paper, paper_std) \
         == math.inf
+
+
+def test_a_trials_value_of_a_searched_key_replaces_the_bases_start():
+    """``--set KEY=V --param KEY=...``: V is where the search starts (trial 0), a trial's KEY its own value; the two
+    are not a key given twice (which the config loader refuses)."""
+    from experiments.calibration.jobs import trial_overrides
+
+    base = ("arm.servo_tau_s=0.5", "arm.backlash_rad=0.05")
+    trial = ("arm.servo_tau_s=0.3",)
+    with pytest.raises(ConfigError, match="set twice"):
+        load_run_config([], (*base, *trial))
+    config = load_run_config([], trial_overrides(base, trial))
+    assert (config.arm.servo_tau_s, config.arm.backlash_rad) == (0.3, 0.05)
+    assert trial_overrides(base, ()) == list(base)
