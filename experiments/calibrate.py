@@ -67,8 +67,9 @@ def add_calibrate_arguments(parser: argparse.ArgumentParser) -> None:
                         "(the largest |ln(sim/paper)|; <= 0.223 = every cell within a factor 1.25) or worst (the "
                         "largest |sim/paper - 1|; <= 0.25 = every cell within 25 %%) or target (the credible "
                         "arm's rules in one figure, <= 1 when each cell is within 20 %%, each spread within 3x the "
-                        "paper's and the low and medium paths round; experiments.calibration.objective); ties "
-                        "broken by the mean (default mean)")
+                        "paper's, the low and medium paths round and the dead time makes the high gain fail) or "
+                        "floor (the same rules with the cells within 30 %%; experiments.calibration.objective); "
+                        "ties broken by the mean (default mean)")
     parser.add_argument("--param", action="append", default=[], metavar="KEY=LOW:HIGH[:log]|KEY=A|B",
                         help="a free parameter; given once or more, these replace the default space "
                         f"({', '.join(p.key for p in DEFAULT_SPACE)})")

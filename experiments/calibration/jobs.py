@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments.calibration.objective import (
+    FLOOR_CELL_BAND,
     LAG_CUT_GAINS,
     cell_stats,
     lag_cut_label,
@@ -271,5 +272,7 @@ def evaluate(trial: Trial, evaluator: Any, seeds: Sequence[int], paper: dict[tup
     trial.score = score(means, paper)
     trial.worst = worst_cell(means, paper)
     trial.max_log = max_log_ratio(means, paper)
-    trial.target = target_figure(trial.cells, roundness_by_gain(trial.runs), paper, paper_std)
+    roundness = roundness_by_gain(trial.runs)
+    trial.target = target_figure(trial.cells, roundness, paper, paper_std)
+    trial.floor = target_figure(trial.cells, roundness, paper, paper_std, cell_band=FLOOR_CELL_BAND)
     return trial

@@ -31,6 +31,9 @@ little stricter on the low side than the "within 25 %" figure ``worst_cell`` = m
                   (high_cut / high) / 0.5,                        the delay makes the high gain fail ...
                   |low_cut / low - 1| / 0.25 )                    ... and not the low gain
 
+``floor`` is the same figure with every cell within 30 % (the hard floor: ``FLOOR_CELL_BAND``) - the character
+rules weigh as much as before, the numbers less.
+
 high_cut and low_cut are the stable cells of the same baseline runs with the arm's dead time cut to one tick
 (``ArmParams.lag_cut``: the lag chain's transport and tracker latency; the servo loop stays) - the gain ``~cut``
 rows of a trial, run with ``target`` only. With the dead time cut the high gain must lose at least half its
@@ -111,9 +114,11 @@ def max_log_ratio(sim_mm: dict[tuple[str, str], float], paper_mm: dict[tuple[str
 
 
 #: objective -> the Trial figure it minimises (all but ``mean`` break ties by the mean score)
-OBJECTIVE_FIGURES = {"mean": "score", "max": "max_log", "worst": "worst", "target": "target"}
+OBJECTIVE_FIGURES = {"mean": "score", "max": "max_log", "worst": "worst", "target": "target", "floor": "floor"}
 #: the ``target`` objective's rules (module doc): cell band, spread over the seeds, roundness
 TARGET_CELL_BAND = 0.20
+#: the ``floor`` objective's band: the same rules with every cell within 30 % (the acceptance's hard floor)
+FLOOR_CELL_BAND = 0.30
 TARGET_STD_FACTOR = 3.0
 TARGET_ROUNDNESS_CV = 0.08
 TARGET_ROUND_GAINS = ("low", "medium")
@@ -159,7 +164,8 @@ def roundness_by_gain(runs: Iterable[dict[str, Any]]) -> dict[str, float]:
 
 
 def target_figure(cells: dict[tuple[str, str], tuple[float, float, int]], roundness: dict[str, float],
-                  paper_mm: dict[tuple[str, str], float], paper_std_mm: dict[tuple[str, str], float]) -> float:
+                  paper_mm: dict[tuple[str, str], float], paper_std_mm: dict[tuple[str, str], float], *,
+                  cell_band: float = TARGET_CELL_BAND) -> float:
     """The ``target`` objective (module doc): <= 1 when every cell is within 20 % of the paper's, every
     cell's std over the seeds at most 3x the paper's, the low and medium gains' stable path round (CV <=
     0.08) and the lag-cut rule holds (:func:`lag_cut_figure`); inf if a cell or a roundness is missing or not
@@ -169,7 +175,7 @@ def target_figure(cells: dict[tuple[str, str], tuple[float, float, int]], roundn
         centre, std, _ = cells.get(key, (math.nan, math.nan, 0))
         if not (math.isfinite(centre) and math.isfinite(std)):
             return math.inf
-        terms.append(abs(centre / target - 1.0) / TARGET_CELL_BAND)
+        terms.append(abs(centre / target - 1.0) / cell_band)
         terms.append(std / (TARGET_STD_FACTOR * paper_std_mm[key]))
     for g in TARGET_ROUND_GAINS:
         cv = roundness.get(g, math.nan)

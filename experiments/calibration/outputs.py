@@ -31,8 +31,8 @@ def _cell_columns() -> list[str]:
 
 def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]) -> None:
     cols = ["trial", "stage", *[p.key for p in space], *_cell_columns(), "score", "max_log_ratio", "worst_cell",
-            "target", "low_cv", "medium_cv", "high_cv", *[f"{g}_cut_ratio" for g in LAG_CUT_GAINS], "failed_runs",
-            "model"]
+            "target", "floor", "low_cv", "medium_cv", "high_cv", *[f"{g}_cut_ratio" for g in LAG_CUT_GAINS],
+            "failed_runs", "model"]
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
@@ -46,7 +46,7 @@ def write_trials_csv(path: Path, space: Sequence[Param], trials: Sequence[Trial]
             cv = roundness_by_gain(t.runs)
             cut = lag_cut_ratios(t.cells)
             w.writerow([t.index, t.stage, *[t.values[p.key] for p in space], *cells, f"{t.score:.6f}",
-                        f"{t.max_log:.6f}", f"{t.worst:.4f}", f"{t.target:.4f}",
+                        f"{t.max_log:.6f}", f"{t.worst:.4f}", f"{t.target:.4f}", f"{t.floor:.4f}",
                         *[f"{cv.get(g, math.nan):.4f}" for g in GAINS], *[f"{cut[g]:.4f}" for g in LAG_CUT_GAINS],
                         failed, t.model_path])
 
@@ -96,6 +96,7 @@ def best_record(space: Sequence[Param], trial: Trial, paper: dict[tuple[str, str
         "max_log_ratio": trial.max_log,
         "worst_cell": trial.worst,
         "target": trial.target,
+        "floor": trial.floor,
         "roundness_cv": roundness_by_gain(trial.runs),
         "lag_cut_ratio": lag_cut_ratios(trial.cells),
         "values": trial.values,

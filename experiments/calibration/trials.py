@@ -43,13 +43,15 @@ class Trial:
     worst: float = math.inf
     max_log: float = math.inf
     target: float = math.inf
+    floor: float = math.inf
 
 
 def trial_attrs(trial: Trial) -> dict[str, Any]:
     """What the study keeps of a trial besides its parameters (Optuna user attributes, JSON)."""
     return {"stage": trial.stage, "overrides": list(trial.overrides), "runs": trial.runs, "model": trial.model_path,
             "cells": {f"{g}/{p}": list(v) for (g, p), v in trial.cells.items()}, "score": trial.score,
-            "worst": trial.worst, "max_log": trial.max_log, "target": trial.target}
+            "worst": trial.worst, "max_log": trial.max_log, "target": trial.target,
+            "floor": trial.floor}
 
 
 def trial_from_study(frozen: Any) -> Trial:
@@ -58,7 +60,8 @@ def trial_from_study(frozen: Any) -> Trial:
     cells = {tuple(k.split("/", 1)): (float(v[0]), float(v[1]), int(v[2])) for k, v in a.get("cells", {}).items()}
     return Trial(frozen.number, a.get("stage", "?"), dict(frozen.params), tuple(a.get("overrides", ())),
                  list(a.get("runs", [])), a.get("model", ""), cells, float(a.get("score", math.inf)),
-                 float(a.get("worst", math.inf)), float(a.get("max_log", math.inf)), float(a.get("target", math.inf)))
+                 float(a.get("worst", math.inf)), float(a.get("max_log", math.inf)), float(a.get("target", math.inf)),
+                 float(a.get("floor", math.inf)))
 
 
 def search(
@@ -99,7 +102,7 @@ def search(
         values = {p.key: p.suggest(ot) for p in space}
         stage = ot.user_attrs.get("stage", sampler)
         t = Trial(ot.number, stage, values, tuple(override_text(p, values[p.key]) for p in space))
-        evaluate(t, evaluator, seeds, paper, statistic, paper_std, lag_cut=objective == "target")
+        evaluate(t, evaluator, seeds, paper, statistic, paper_std, lag_cut=objective in ("target", "floor"))
         for k, v in trial_attrs(t).items():
             ot.set_user_attr(k, v)
         return float(getattr(t, figure))
