@@ -477,7 +477,16 @@ def _run_protocol(spec: StudySpec) -> dict[str, float]:
 
     config = load_run_config(spec.config_paths, spec.all_overrides())
     return {"duration_s": float(config.protocol.duration_s), "spiral_end_s": float(config.trajectory.spiral_s),
-            "omega_rad_s": float(config.trajectory.omega_rad_s)}
+            "omega_rad_s": float(config.trajectory.omega_rad_s), "settings": horizon_line(config)}
+
+
+def horizon_line(config: Any) -> str:
+    """What the learned rows predict over, beside the arm's lag (a report of another horizon says so)."""
+    arm, h = config.arm, config.predictor.horizon_ticks
+    return (f"Predictor horizon D = {h} ticks ({h * arm.dt_s:.2f} s; the paper's 0.14 s is 7). The simulated arm: dead "
+            f"time {arm.dead_time_ticks} ticks ({arm.dead_time_ticks * arm.dt_s:.2f} s), whole lag "
+            f"{arm.whole_lag_ticks} ticks ({arm.whole_lag_ticks * arm.dt_s:.2f} s: dead time + the servo loop's "
+            f"{arm.servo_tau_s:.2f} s). Table II's modelling errors and No-Pred are over D.")
 
 
 def study(
@@ -503,6 +512,7 @@ def study(
     # with the real loop, load the config here once: a bad file or --set fails before any worker starts
     protocol = _run_protocol(spec) if setup_fn is None else {}
     duration_s = protocol.pop("duration_s", spec.duration_s)
+    settings = protocol.pop("settings", "")
     print(
         f"softsmith study: {len(spec.methods)} methods x {len(spec.gains)} gains x {len(spec.seed_list)} "
         f"seeds = {spec.n_runs()} runs" + (f" of {duration_s:g} s" if duration_s else "") + f" into {out}",
@@ -525,7 +535,7 @@ def study(
         "runs_total_s": float(table.drop_duplicates(["method", "gain", "seed"])["wall_s"].sum()),
     }
     report = build_report(table, paper, failed=failed, n_runs=spec.n_runs())
-    report_path = write_report(table, out, paper, report=report, wall_s=wall)
+    report_path = write_report(table, out, paper, report=report, wall_s=wall, settings=settings)
     figs = [
         figure3(out, gains=spec.gains, seed=spec.seed_list[0],
                 **{k: v for k, v in protocol.items() if k == "spiral_end_s"}),

@@ -95,7 +95,8 @@ def render_findings(report: StudyReport) -> str:
     return "\n".join(lines)
 
 
-def render_report(report: StudyReport, *, wall_s: Mapping[str, float] | None = None) -> str:
+def render_report(report: StudyReport, *, wall_s: Mapping[str, float] | None = None,
+                  settings: str = "") -> str:
     n_ok = sum(1 for f in report.findings if f.verdict)
     lines = [
         "# softsmith study report",
@@ -103,6 +104,8 @@ def render_report(report: StudyReport, *, wall_s: Mapping[str, float] | None = N
         f"Runs: {report.n_done} of {report.n_runs} finished, {len(report.failed)} failed. "
         f"Findings reproduced: {n_ok} of {len(report.findings)}.",
     ]
+    if settings:
+        lines += ["", settings]
     if wall_s:
         lines.append("Wall time: " + ", ".join(f"{k} {v:.1f} s" for k, v in wall_s.items()) + ".")
     if report.failed:
@@ -194,15 +197,18 @@ def write_report(
     report: StudyReport | None = None,
     failed: Mapping[str, Any] | None = None,
     wall_s: Mapping[str, float] | None = None,
+    settings: str = "",
 ) -> Path:
-    """Write ``REPORT.md``, ``tables.json`` and ``cells.csv`` into ``out_dir``; return the REPORT.md path."""
+    """Write ``REPORT.md``, ``tables.json`` and ``cells.csv`` into ``out_dir``; return the REPORT.md path.
+    ``settings``: a line on what the runs were (the predictor's horizon beside the arm's lag), shown under the
+    run counts."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = report or build_report(table, paper, failed=failed)
     _atomic_write_text(out_dir / "tables.json", json.dumps(_tables_json(report), indent=1))
     _atomic_write_text(out_dir / "cells.csv", report.cells.to_csv(index=False))
     path = out_dir / "REPORT.md"
-    _atomic_write_text(path, render_report(report, wall_s=wall_s))
+    _atomic_write_text(path, render_report(report, wall_s=wall_s, settings=settings))
     return path
 
 
