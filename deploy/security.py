@@ -13,17 +13,35 @@ the clients check the router's. The router then applies Zenoh's access control, 
   and the predictor's stats the predictor, the reference the reference publisher, the run control the
   launcher (and the sim, whose ``stop`` ends the run it served), the supervision events the launcher...;
 - a service's config queryable (``<service>/config``: declaring it, answering on it) and its liveliness token
-  (``<service>/alive``) belong to that service alone.
+  (``<service>/alive``) belong to that service alone;
+- recovery (``zenoh.ext``, :mod:`common.bus.zenoh_bus`): a stream's publishers alone may declare the cache
+  queryable and put the heartbeats under the stream's ``<key>/@adv/**``, and answer with the stream's samples;
+  every party may subscribe to the heartbeats and ask the caches (``<robot>/**/@adv/**``) - so a router restart
+  is recovered in a secured deployment too, and no one can slip samples of a stream they may not publish into a
+  recording by way of its recovery.
+
+Several robots on one router (``certs --robot a --robot b``): every party is ``<robot>.<service>``
+(:func:`party_name`), and the router's ACL is each robot's block, its rule and subject ids prefixed with the robot
+(:func:`lab_access_control`): robot a's controller may publish robot a's command and nothing of robot b's.
+``softsmith up --robot a --router tls/HOST:PORT --secure --certs DIR`` runs robot a's parties of such a deployment
+(:func:`robot_deployment`).
 
 So a process without a CA-signed certificate cannot even connect, one with a certificate of another service
 (the viewer, say) can neither get a command to the servos nor a pose to the controller, nor answer for the
-sim's config or pretend the predictor is alive. Access control runs in the router, so every service must be
-a client of it (softsmith's default); peers talking directly would bypass it. ``softsmith replay``, which
-publishes a recording's every stream, has no place in a secured deployment.
+sim's config or pretend the predictor is alive. ``softsmith replay``, which publishes a recording's every
+stream, has no place in a secured deployment.
+
+**Peer links.** The access control is enforced where the traffic flows: Zenoh applies it on every link of a
+session that has it, in any mode. The hot-path services that ``softsmith up`` links peer to peer
+(``deploy.stack``, ``make_deployment(peers=...)``) each carry the same rules (:func:`peer_access_control`) and
+listen on mutual TLS with a certificate that names the host they listen on, so a peer checks every sample that
+reaches it over a peer link as the router checks the ones that reach it: a foreign publisher - or a party
+without a certificate - is refused on each stream, on whichever link it tries. The one addition is the
+router, trusted as a relay (it forwards only what its own access control let in).
 
 Zenoh 1.x configuration keys used (``transport/link/tls``): ``root_ca_certificate``;
-``listen_certificate`` / ``listen_private_key`` (router); ``connect_certificate`` /
-``connect_private_key`` (clients); ``enable_mtls`` (both sides); and the ``access_control`` block with
+``listen_certificate`` / ``listen_private_key`` (router, peers); ``connect_certificate`` /
+``connect_private_key`` (clients, peers); ``enable_mtls`` (both sides); and the ``access_control`` block with
 ``rules`` (id, permission, flows, messages, key_exprs), ``subjects`` (id, cert_common_names) and
 ``policies`` (rules x subjects). Verified with real sessions in ``tests/deploy/test_security.py``.
 
@@ -83,6 +101,11 @@ STREAM_PUBLISHERS: Mapping[str, tuple[str, ...]] = dataflow.stream_publishers()
 _SHARED_MESSAGES = ("declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query")
 # ... and receive (egress only): samples, replies, other parties' queryables and tokens
 _RECEIVED_MESSAGES = ("put", "reply", "declare_queryable", "liveliness_token")
+# the key of the recovery machinery under a key (Zenoh's advanced publishers and subscribers: zenoh.ext)
+_RECOVERY_SUFFIX = "@adv/**"
+# every Zenoh ACL message kind: what a peer lets the router relay (the router checked it on its way in)
+_RELAYED_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
+                     "declare_liveliness_subscriber", "liveliness_query")
 DEFAULT_DAYS = 365
 DEFAULT_HOSTS = ("127.0.0.1", "localhost")
 #: Zenoh's transmission priorities and the most batches a queue may have (a session refuses more)
@@ -155,13 +178,15 @@ def make_ca(directory: str | Path, *, common_name: str = "softsmith-ca",
 
 def issue(ca: Credentials, name: str, *, hosts: Iterable[str] = DEFAULT_HOSTS, days: int = DEFAULT_DAYS,
           directory: str | Path | None = None) -> Credentials:
-    """Key and certificate ``<name>.key``/``<name>.pem`` signed by ``ca``, CN = ``name``.
+    """Key and certificate ``<name>.key``/``<name>.pem`` signed by ``ca``, CN = ``name`` (a service's name, or
+    ``<robot>.<service>``: :func:`party_name`).
 
     ``hosts`` become subject alternative names (IP or DNS): the router's certificate must carry the
     address clients connect to (``tls/HOST:PORT``); a client's only identifies it (its CN is what the
     access control matches). Usable as TLS server and client certificate.
     """
-    check_name(name, "certificate name")
+    for part in name.split(".", 1):  # a service, or <robot>.<service> (party_name): each a key chunk
+        check_name(part, "certificate name")
     d = Path(directory) if directory is not None else ca.certificate.parent
     d.mkdir(parents=True, exist_ok=True)
     try:
@@ -195,12 +220,21 @@ def _san(host: str) -> x509.GeneralName:
 # Zenoh configuration
 
 
+def party_name(robot: str, service: str, *, scoped: bool) -> str:
+    """The certificate CN of ``service``: its name, or in a deployment of several robots (``scoped``)
+    ``<robot>.<service>``, so that the ACL tells robot a's controller from robot b's."""
+    return f"{robot}.{service}" if scoped else service
+
+
 def access_control(robot: str, *, services: Sequence[str] = SERVICE_NAMES,
-                   publishers: Mapping[str, Sequence[str]] = STREAM_PUBLISHERS) -> dict[str, Any]:
+                   publishers: Mapping[str, Sequence[str]] = STREAM_PUBLISHERS, scoped: bool = False) -> dict[str, Any]:
     """The router's ``access_control`` block for ``robot`` (deny by default; see the module docstring):
     ``publishers`` gives each stream its publishers; every party of ``services`` owns its own config
-    queryable and liveliness token."""
+    queryable and liveliness token, and the keys :data:`common.dataflow.FOREIGN_KEYS` gives it. ``scoped``: the
+    parties are ``<robot>.<service>`` (:func:`party_name`) and every rule and subject id starts with
+    ``<robot>.``, so that the blocks of several robots merge into one router's (:func:`lab_access_control`)."""
     topics = Topics(robot)
+    tag = f"{robot}." if scoped else ""
     streams = topics.streams()
     unknown = sorted(set(publishers) - set(streams))
     if unknown:
@@ -213,33 +247,70 @@ def access_control(robot: str, *, services: Sequence[str] = SERVICE_NAMES,
             if n not in services:
                 raise ConfigError(f"{n!r} may publish {attr} but is not among the parties {tuple(services)}")
     namespace = f"{topics.prefix}/**"
+    recovery = f"{namespace}/{_RECOVERY_SUFFIX}"  # `**` does not match the verbatim chunk @adv: said apart
     rules: list[dict[str, Any]] = [
-        {"id": "namespace", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": list(_SHARED_MESSAGES), "key_exprs": [namespace]},
-        {"id": "receive", "permission": "allow", "flows": ["egress"], "messages": list(_RECEIVED_MESSAGES),
-         "key_exprs": [namespace]},
+        {"id": f"{tag}namespace", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": list(_SHARED_MESSAGES), "key_exprs": [namespace, recovery]},
+        {"id": f"{tag}receive", "permission": "allow", "flows": ["egress"], "messages": list(_RECEIVED_MESSAGES),
+         "key_exprs": [namespace, recovery]},
     ]
-    subjects: list[dict[str, Any]] = [{"id": "parties", "cert_common_names": list(services)}]
-    policies: list[dict[str, Any]] = [{"rules": ["namespace", "receive"], "subjects": ["parties"]}]
+    cn = {name: party_name(robot, name, scoped=scoped) for name in services}
+    subjects: list[dict[str, Any]] = [{"id": f"{tag}parties", "cert_common_names": [cn[n] for n in services]}]
+    policies: list[dict[str, Any]] = [{"rules": [f"{tag}namespace", f"{tag}receive"], "subjects": [f"{tag}parties"]}]
     # one rule per publisher, listing the streams it may publish (fewer rules than one per stream x party)
     by_party: dict[str, list[str]] = {}
     for attr in sorted(publishers):
         for n in publishers[attr]:
             by_party.setdefault(n, []).append(streams[attr])
     for name in services:
-        rule = f"own-{name}"
+        rule = f"{tag}own-{name}"
         own = [{"id": f"{rule}-config", "permission": "allow", "flows": ["ingress"],
                 "messages": ["declare_queryable", "reply"], "key_exprs": [topics.config(name)]},
                {"id": f"{rule}-alive", "permission": "allow", "flows": ["ingress"],
                 "messages": ["liveliness_token"], "key_exprs": [topics.alive(name)]}]
         if by_party.get(name):
+            # its streams: put on them, and answer a recovery query with their samples (a reply has the sample's key)
             own.append({"id": f"{rule}-publish", "permission": "allow", "flows": ["ingress"],
-                        "messages": ["put"], "key_exprs": by_party[name]})
+                        "messages": ["put", "reply"], "key_exprs": by_party[name]})
+            own.append({"id": f"{rule}-recovery", "permission": "allow", "flows": ["ingress"],
+                        "messages": ["declare_queryable", "put"],
+                        "key_exprs": [f"{key}/{_RECOVERY_SUFFIX}" for key in by_party[name]]})
+        if name in dataflow.FOREIGN_KEYS:  # keys outside the namespace (the ROS 2 bridge's rmw_zenoh keys)
+            data, tokens = (tuple(k.format(robot=robot) for k in keys) for keys in dataflow.FOREIGN_KEYS[name])
+            own += [{"id": f"{rule}-foreign-publish", "permission": "allow", "flows": ["ingress", "egress"],
+                     "messages": ["put", "declare_subscriber"], "key_exprs": list(data)},
+                    {"id": f"{rule}-foreign-alive", "permission": "allow", "flows": ["ingress"],
+                     "messages": ["liveliness_token"], "key_exprs": list(tokens)}]
         rules += own
-        subjects.append({"id": name, "cert_common_names": [name]})
-        policies.append({"rules": [r["id"] for r in own], "subjects": [name]})
+        subjects.append({"id": f"{tag}{name}", "cert_common_names": [cn[name]]})
+        policies.append({"rules": [r["id"] for r in own], "subjects": [f"{tag}{name}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+def lab_access_control(robots: Sequence[str], *, services: Sequence[str] = SERVICE_NAMES) -> dict[str, Any]:
+    """One router's access control for several robots: each robot's block (:func:`access_control`, scoped), merged -
+    a party of robot a (CN ``a.<service>``) may publish only on robot a's streams."""
+    if len(set(robots)) != len(robots) or not robots:
+        raise ConfigError(f"robots {list(robots)}: give each robot once, at least one")
+    blocks = [access_control(r, services=services, scoped=True) for r in robots]
+    return {"enabled": True, "default_permission": "deny",
+            **{part: [item for b in blocks for item in b[part]] for part in ("rules", "subjects", "policies")}}
+
+
+def peer_access_control(robot: str, *, services: Sequence[str] = SERVICE_NAMES,
+                        publishers: Mapping[str, Sequence[str]] = STREAM_PUBLISHERS) -> dict[str, Any]:
+    """The ``access_control`` block of a peer (module docstring, "Peer links"): the router's rules
+    (:func:`access_control`), and the router (CN ``router``) allowed to relay everything under the robot's
+    namespace both ways - it forwards only what its own access control admitted, and a peer that refused it
+    would get neither the launcher's start nor give the recorder anything."""
+    acl = access_control(robot, services=services, publishers=publishers)
+    acl["rules"].append({"id": "relay", "permission": "allow", "flows": ["ingress", "egress"],
+                         "messages": list(_RELAYED_MESSAGES),
+                         "key_exprs": [f"{Topics(robot).prefix}/**", f"{Topics(robot).prefix}/**/{_RECOVERY_SUFFIX}"]})
+    acl["subjects"].append({"id": ROUTER_NAME, "cert_common_names": [ROUTER_NAME]})
+    acl["policies"].append({"rules": ["relay"], "subjects": [ROUTER_NAME]})
+    return acl
 
 
 def router_config(router: Credentials, acl: Mapping[str, Any]) -> dict[str, Any]:
@@ -264,6 +335,22 @@ def client_config(client: Credentials) -> dict[str, Any]:
             "connect_private_key": str(client.private_key),
             "enable_mtls": True,
         }}},
+    }
+
+
+def peer_config(peer: Credentials, acl: Mapping[str, Any]) -> dict[str, Any]:
+    """A peer's Zenoh config entries: TLS on both sides of its links (it listens for the peers that connect to
+    it and connects to the others; mutual auth either way) and the access control (:func:`peer_access_control`)."""
+    return {
+        "transport": {"link": {"tls": {
+            "root_ca_certificate": str(peer.ca_certificate),
+            "listen_certificate": str(peer.certificate),
+            "listen_private_key": str(peer.private_key),
+            "connect_certificate": str(peer.certificate),
+            "connect_private_key": str(peer.private_key),
+            "enable_mtls": True,
+        }}},
+        "access_control": dict(acl),
     }
 
 
@@ -303,6 +390,8 @@ class Deployment:
     ca: Credentials
     credentials: Mapping[str, Credentials]
     config_files: Mapping[str, Path]
+    #: the services whose file is a peer's (:func:`peer_config`)
+    peers: tuple[str, ...] = ()
 
     def env(self, name: str, endpoint: str) -> dict[str, str]:
         """The environment a service ``name`` runs with to reach the router at ``endpoint``."""
@@ -323,22 +412,60 @@ def merge_config(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict[str,
 
 def make_deployment(directory: str | Path, robot: str = "sim0", *, hosts: Iterable[str] = DEFAULT_HOSTS,
                     services: Sequence[str] = SERVICE_NAMES, days: int = DEFAULT_DAYS,
-                    extra_config: Mapping[str, Any] | None = None) -> Deployment:
-    """CA, router and service certificates, the router's config (TLS + ACL) and one client config per
-    service, all in ``directory``. ``hosts``: the router's addresses (names or IPs) clients connect to.
-    ``extra_config``: Zenoh settings merged into every one of those files (e.g. transmission queues)."""
+                    extra_config: Mapping[str, Any] | None = None,
+                    robots: Sequence[str] | None = None, peers: Sequence[str] = ()) -> Deployment:
+    """CA, router and service certificates, the router's config (TLS + ACL) and one config per service, all in
+    ``directory``: a client's for most, a peer's (:func:`peer_config`: listening on TLS, the access control of
+    :func:`peer_access_control`) for the services of ``peers``. ``hosts``: the addresses (names or IPs) clients
+    connect to - the router's, and a peer's, whose certificate names them too. ``extra_config``: Zenoh settings
+    merged into every one of those files (e.g. transmission queues). ``robots``: a router shared by several robots -
+    every party is ``<robot>.<service>`` (its files ``<robot>.<service>.pem/.key/.json5``) and the ACL is
+    :func:`lab_access_control`'s; the Deployment returned is ``robot``'s view of it (:func:`robot_deployment`). Peer
+    links are for one robot's stack on one machine: a deployment of several robots makes none."""
     d = Path(directory)
     hosts = tuple(hosts)
+    unknown = sorted(set(peers) - set(services))
+    if unknown:
+        raise ConfigError(f"peers {unknown} are not among the parties {tuple(services)}")
+    if robots is not None and peers:
+        raise ConfigError("peer links are for one robot's stack on one machine: a deployment of several robots "
+                          "(robots=...) makes none")
     ca = make_ca(d, days=days)
     creds = {ROUTER_NAME: issue(ca, ROUTER_NAME, hosts=hosts, days=days)}
-    acl = access_control(robot, services=services)
+    scoped = robots is not None
+    members = tuple(robots) if scoped else (robot,)
+    acl = lab_access_control(members, services=services) if scoped else access_control(robot, services=services)
     extra = extra_config or {}
     files = {ROUTER_NAME: write_config(d / f"{ROUTER_NAME}.json5",
                                        merge_config(router_config(creds[ROUTER_NAME], acl), extra))}
+    if scoped:
+        for member in members:
+            for service in services:
+                name = party_name(member, service, scoped=scoped)
+                creds[name] = issue(ca, name, hosts=(), days=days)
+                files[name] = write_config(d / f"{name}.json5", merge_config(client_config(creds[name]), extra))
+        return robot_deployment(d, robot if robot in members else members[0], services=services)
+    peer_acl = peer_access_control(robot, services=services) if peers else {}
     for name in services:
-        creds[name] = issue(ca, name, hosts=(), days=days)
-        files[name] = write_config(d / f"{name}.json5", merge_config(client_config(creds[name]), extra))
-    return Deployment(d, robot, ca, creds, files)
+        creds[name] = issue(ca, name, hosts=hosts if name in peers else (), days=days)
+        own = peer_config(creds[name], peer_acl) if name in peers else client_config(creds[name])
+        files[name] = write_config(d / f"{name}.json5", merge_config(own, extra))
+    return Deployment(d, robot, ca, creds, files, peers=tuple(peers))
+
+
+def robot_deployment(directory: str | Path, robot: str, *, services: Sequence[str] = SERVICE_NAMES) -> Deployment:
+    """One robot's parties of a deployment of several robots made in ``directory`` (``make_deployment(...,
+    robots=...)``): each service's Zenoh config file ``<robot>.<service>.json5`` under its service name, for
+    ``softsmith up --router ... --secure --certs DIRECTORY``; ConfigError naming a file that is missing."""
+    d = Path(directory)
+    files = {service: d / f"{party_name(robot, service, scoped=True)}.json5" for service in services}
+    missing = [str(f) for f in files.values() if not f.is_file()]
+    if missing:
+        raise ConfigError(f"no credentials of robot {robot!r} in {d}: {', '.join(missing[:3])} missing (make them with "
+                          f"python -m deploy.security certs --out {d} --robot {robot} --robot ...)")
+    creds = {service: Credentials(service, d / f"{robot}.{service}.pem", d / f"{robot}.{service}.key", d / "ca.pem")
+             for service in services}
+    return Deployment(d, robot, Credentials("ca", d / "ca.pem", d / "ca.key", d / "ca.pem"), creds, files)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -356,11 +483,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     certs = sub.add_parser("certs", help="make a CA, certificates and Zenoh config files for a deployment")
     certs.add_argument("--out", required=True, metavar="DIR")
-    certs.add_argument("--robot", default="sim0")
+    certs.add_argument("--robot", action="append", default=None,
+                       help="the robot (default sim0); repeated: one router for several robots, every party "
+                       "<robot>.<service> and each robot's streams its own parties' alone")
     certs.add_argument("--host", action="append", default=None, metavar="HOST",
                        help="an address clients use to reach the router (repeatable; "
                        "default 127.0.0.1 and localhost)")
     certs.add_argument("--days", type=int, default=DEFAULT_DAYS)
+    certs.add_argument("--peer", action="append", default=[], metavar="SERVICE",
+                       help="a service that links peer to peer (repeatable): its file is a peer's - TLS on both "
+                       "sides, the access control - and its certificate names the --host addresses")
     certs.add_argument("--tx-queue-batches", type=int, default=MAX_TX_QUEUE_BATCHES, metavar="N",
                        help=f"transmission batches per priority in every config file (default "
                        f"{MAX_TX_QUEUE_BATCHES}; 0: leave Zenoh's default of 2)")
@@ -373,8 +505,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "certs":
             extra = tx_queue_config(args.tx_queue_batches) if args.tx_queue_batches else None
-            dep = make_deployment(args.out, args.robot, hosts=args.host or DEFAULT_HOSTS, days=args.days,
-                                  extra_config=extra)
+            robots = args.robot or ["sim0"]
+            dep = make_deployment(args.out, robots[0], hosts=args.host or DEFAULT_HOSTS, days=args.days,
+                                  extra_config=extra, robots=robots if len(robots) > 1 else None, peers=args.peer)
             print(json.dumps({name: str(path) for name, path in dep.config_files.items()}, indent=2))
             return 0
         stop = threading.Event()

@@ -6,6 +6,7 @@ import logging
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from typing import Any
 
 from common.errors import BusError, SoftsmithError
@@ -23,8 +24,9 @@ class Publisher(ABC):
     key: str
 
     @abstractmethod
-    def put(self, payload: bytes) -> None:
-        """Send ``payload`` (dropped, not blocked, under congestion)."""
+    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        """Send ``payload`` (dropped, not blocked, under congestion); ``attachment``: bytes sent beside it (Zenoh's
+        sample attachment: the ROS 2 bridge's sequence number, timestamp and publisher id)."""
 
     @abstractmethod
     def matched(self) -> bool:
@@ -57,6 +59,24 @@ class Latest(ABC):
         """Undeclare the subscriber."""
 
 
+@dataclass(frozen=True)
+class Received:
+    """One sample taken from a :class:`Queue` with what the bus knows of its delivery.
+
+    ``source``: the publisher it came from (Zenoh's global id of the publisher, ``"<zid>/<eid>"``; "" when the
+    sample carries none); ``recovered``: it did not arrive live but from the publisher's cache, after a gap
+    (:meth:`Bus.queue` with ``recover=True``); ``missed_before``: how many samples this publisher sent between
+    the previous one this queue delivered and this one that never arrived and could not be recovered (0 but
+    with ``recover=True``: a plain queue does not look).
+    """
+
+    key: str
+    payload: bytes
+    source: str = ""
+    recovered: bool = False
+    missed_before: int = 0
+
+
 class Queue(ABC):
     """Every sample on a key expression, in arrival order, up to ``capacity`` buffered."""
 
@@ -64,10 +84,17 @@ class Queue(ABC):
     capacity: int
     #: samples dropped because the queue was full (MemoryBus only; Zenoh blocks instead)
     dropped: int = 0
+    #: a recovering queue's samples that came from a publisher's cache, and those lost for good (Zenoh only)
+    recovered: int = 0
+    missed: int = 0
 
     @abstractmethod
     def drain(self) -> list[tuple[str, bytes]]:
         """All buffered ``(key, payload)`` (at most ``capacity``), oldest first; never blocks."""
+
+    def drain_received(self) -> list[Received]:
+        """:meth:`drain` with what the bus knows of each sample's delivery (:class:`Received`)."""
+        return [Received(key, payload) for key, payload in self.drain()]
 
     def wait(self, timeout_s: float) -> list[tuple[str, bytes]]:
         """Like :meth:`drain`, but wait up to ``timeout_s`` for at least one item ([] on timeout)."""
@@ -120,8 +147,10 @@ class Bus(ABC):
     """One session on the bus; its semantics are in the docstring of :mod:`common.bus`."""
 
     @abstractmethod
-    def publisher(self, key: str, *, express: bool = False) -> Publisher:
-        """Declare a publisher on the concrete key ``key``."""
+    def publisher(self, key: str, *, express: bool = False, recoverable: bool = True) -> Publisher:
+        """Declare a publisher on the concrete key ``key``; ``recoverable``: its samples can be recovered by a
+        recovering queue (the Zenoh bus keeps a cache and heartbeats beside ``key``); false for keys another
+        protocol owns (the ROS 2 bridge's rmw_zenoh topics)."""
 
     @abstractmethod
     def latest(self, key: str, *, wake: bool = True) -> Latest:
@@ -129,9 +158,10 @@ class Bus(ABC):
         :meth:`wait_activity` (see :mod:`common.bus`)."""
 
     @abstractmethod
-    def queue(self, key: str, capacity: int, *, wake: bool = True) -> Queue:
+    def queue(self, key: str, capacity: int, *, wake: bool = True, recover: bool = False) -> Queue:
         """Subscribe to ``key`` keeping up to ``capacity`` samples in order; ``wake`` as for
-        :meth:`latest`."""
+        :meth:`latest`; ``recover``: a sample that did not arrive (a router restart, a link down) is fetched
+        again from its publisher's cache, and what cannot be is counted (:meth:`Queue.drain_received`)."""
 
     @abstractmethod
     def liveliness_token(self, key: str) -> Token:

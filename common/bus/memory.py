@@ -72,7 +72,7 @@ class _MemoryPublisher(Publisher):
         self._bus = bus
         self._closed = False
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:  # the attachment is not kept
         data = check_payload(payload)
         self._bus._check_open(f"put on {self.key}")
         if self._closed:
@@ -239,7 +239,7 @@ class MemoryBus(Bus):
             self._subs.append(sub)
         return sub
 
-    def publisher(self, key: str, *, express: bool = False) -> Publisher:
+    def publisher(self, key: str, *, express: bool = False, recoverable: bool = True) -> Publisher:
         self._check_open(f"declare publisher {key}")
         return _MemoryPublisher(self, check_key(key, wildcards=False))
 
@@ -249,7 +249,8 @@ class MemoryBus(Bus):
         sub.wake = wake
         return self._add_sub(sub)
 
-    def queue(self, key: str, capacity: int, *, wake: bool = True) -> Queue:
+    def queue(self, key: str, capacity: int, *, wake: bool = True, recover: bool = False) -> Queue:
+        # recover: nothing is lost between sessions of one hub, so there is nothing to recover
         self._check_open(f"subscribe {key}")
         sub = _MemoryQueue(self, check_key(key), check_capacity(capacity))
         sub.wake = wake

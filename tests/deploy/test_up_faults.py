@@ -7,7 +7,10 @@ deployment shape), 25 s of the protocol (ldn3, medium gain, seed 4), a fault inj
 - a predictor that crashes at start every time: the run is stopped, exit 3, the message names it;
 - the emulated Aurora unplugged for 2 s: the tracker reopens, the run completes, the gap is counted - by the
   launcher from the recorded frame numbers and by the tracker from its own, which must agree;
-- the Aurora unplugged for good: the run cannot finish, exit 3, and says why.
+- the Aurora unplugged for good: the run cannot finish, exit 3, and says why;
+- the router killed: with the hot path linked peer to peer (``up``'s default) the loop keeps commanding while
+  the supervisor starts a new router; with every service a client of the router (``--hot-path router``) it
+  cannot (the contrast that shows the count counts).
 
 The test watches the run on its bus (a client of the run's router, found in ``services.json``, which ``up``
 writes while the run goes) and kills by the pid ``services.json`` gives. Assertions are on what the run
@@ -16,19 +19,14 @@ reports and on the processes, not on timings (the fault-time latencies are asser
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import time
 from pathlib import Path
 
 import pytest
-from launch import UpProcess
-from waiting import wait_for
+from launch import WatchedRun
 
 from common import messages as msg
-from common.bus import BusConfig
-from common.bus.zenoh_bus import ZenohBus
 from common.topics import Topics
 from deploy.launcher import EXIT_INCOMPLETE
 from services.recorder.mcap_io import read_mcap
@@ -39,88 +37,16 @@ DURATION_S = 25.0
 N_TICKS = int(DURATION_S / 0.02)
 FAULT_TICK = 400
 TOPICS = Topics("sim0")
-START_TIMEOUT_S = 180.0
-
-
-class WatchedRun:
-    """One ``softsmith up`` of the protocol (:class:`launch.UpProcess`) and the test's session on its router."""
-
-    def __init__(self, process: UpProcess, out: Path, duration_s: float):
-        self.process = process
-        self.n_ticks = int(round(duration_s / 0.02))
-        written = self._wait(lambda: next(iter(out.glob("*/services.json")), None), "services.json")
-        self.run_dir = written.parent
-        router = self.services()["router"]
-        endpoint = router["argv"][router["argv"].index("--listen") + 1]
-        self.bus = ZenohBus(BusConfig(connect=(endpoint,), connect_timeout_ms=-1))
-        self.states = self.bus.latest(TOPICS.controller_state)
-        self.tick = -1
-
-    def _wait(self, fn, what: str, timeout_s: float = START_TIMEOUT_S, *, until_exit: bool = False):
-        def running() -> None:
-            assert self.process.running(), \
-                f"up ended (code {self.process.proc.returncode}) while waiting for {what}: {self.err()[-3000:]}"
-
-        return wait_for(fn, timeout_s, what, poll_s=0.02, between=None if until_exit else running)
-
-    def err(self) -> str:
-        return self.process.err()
-
-    def ended(self) -> bool:
-        return not self.process.running()
-
-    def services(self) -> dict[str, dict]:
-        while True:  # written atomically; absent only before the first start
-            try:
-                return {s["name"]: s for s in json.loads((self.run_dir / "services.json").read_text())}
-            except FileNotFoundError:
-                time.sleep(0.02)
-
-    def wait_tick(self, k: int) -> None:
-        def reached() -> bool:
-            p = self.states.take()
-            if p is not None:
-                self.tick = max(self.tick, msg.decode(p, msg.ControllerState).tick)
-            return self.tick >= k
-
-        self._wait(reached, f"tick {k}")
-
-    def kill(self, name: str) -> int:
-        pid = self.services()[name]["pid"]
-        os.kill(pid, signal.SIGKILL)
-        return pid
-
-    def configure(self, name: str, changes: dict) -> dict:
-        return json.loads(self.bus.get(TOPICS.config(name), json.dumps(changes).encode(), timeout_s=5.0))
-
-    def finish(self, timeout_s: float = 240.0) -> tuple[int, dict, dict[str, dict]]:
-        code, summary = self.process.finish(timeout_s)
-        self.bus.close()
-        if summary:
-            assert summary == json.loads((self.run_dir / "metrics.json").read_text())
-        return code, summary, self.services()
-
-    def close(self) -> None:
-        self.process.stop()
-        self.bus.close()
 
 
 @pytest.fixture
-def run_protocol(up, tmp_path):
+def run_protocol(watched_up):
     """``run_protocol(*extra, duration_s=...)``: the protocol's run (ldn3, medium gain, seed 4) through ``up``,
-    watched (:class:`WatchedRun`)."""
-    runs: list[WatchedRun] = []
-
+    watched (:class:`launch.WatchedRun`)."""
     def start(*extra: str, duration_s: float = DURATION_S) -> WatchedRun:
-        out = tmp_path / f"runs{len(runs)}"
-        process = up("--duration", str(duration_s), "--method", "ldn3", "--gain", "medium", "--seed", "4",
-                     "--out", str(out), *extra)
-        runs.append(WatchedRun(process, out, duration_s))
-        return runs[-1]
+        return watched_up(duration_s, "--method", "ldn3", "--gain", "medium", "--seed", "4", *extra)
 
-    yield start
-    for r in runs:
-        r.close()
+    return start
 
 
 def supervision_events(run_dir: Path) -> list[msg.SupervisionEvent]:
@@ -241,3 +167,43 @@ def test_tracker_gone_for_good_the_run_cannot_finish_and_says_why(run_protocol):
     assert FAULT_TICK <= r["last_pose_tick"] <= unplugged_at  # no pose measured after the unplug
     assert "INCOMPLETE" in run.err()
     assert services["tracker"]["status"]["counters"]["losses"] == 1
+
+
+@pytest.mark.parametrize("hot_path", ["peer", "router"])
+def test_the_loop_keeps_commanding_while_the_router_restarts(run_protocol, hot_path):
+    """``kill -9`` of the router (its pid from ``services.json``) at tick 400; the supervisor restarts it. The
+    ticks without a command are counted by the loop's own services (their final status in ``services.json``): the
+    poses the tracker published that the servos got no command for - the controller's unanswered poses plus the
+    commands lost on the way. Peer to peer the loop never passes through the router, so the outage costs it next
+    to nothing; through the router every tick of the outage goes without a command. (The recording's side of the
+    outage - what the recorder, a client of the router, missed - is not looked at here.)"""
+    run = run_protocol("--hot-path", hot_path)
+    run.wait_tick(FAULT_TICK)
+    killed = run.kill("router")
+    _code, summary, services = run.finish()
+    assert summary["supervision"]["restarts"]["router"] == 1
+    (outage,) = [o for o in summary["supervision"]["outages"] if o["service"] == "router"]
+    assert outage["exit_code"] == -9 and outage["alive_at_s"] is not None
+    assert services["router"]["processes"][0]["pid"] == killed
+    ctl = services["controller"]["status"]
+    poses = services["tracker"]["status"]["counters"]["published"]
+    commanded = ctl["published"][TOPICS.servo_command]
+    received = services["servos"]["status"]["counters"]["commands"]
+    # every pose the controller got no command out for lies in one of its unanswered ranges
+    assert poses >= N_TICKS * 0.9 and received <= commanded <= poses
+    assert ctl["unanswered"]["ticks"] == ctl["last_tick"] + 1 - commanded
+    # the outage: from the last tick commanded before the kill (as the launcher saw it) for as long as the
+    # router was down, and a second more for everything to settle
+    outage_ticks = round(outage["downtime_s"] / 0.02)
+    window = range(outage["tick"] + 1, outage["tick"] + 1 + outage_ticks + 50)
+    in_outage = sum(1 for a, b in ctl["unanswered"]["ranges"] for k in range(a, b + 1) if k in window)
+    if hot_path == "peer":
+        assert in_outage <= outage_ticks / 4, (in_outage, outage_ticks, ctl["unanswered"])
+    else:
+        assert in_outage >= outage_ticks / 2, (in_outage, outage_ticks, ctl["unanswered"])
+    print(f"\nrouter killed at tick {outage['tick']} ({hot_path} links): down {outage['downtime_s']:.2f} s "
+          f"({outage_ticks} ticks); {in_outage} ticks without a command in the outage and the second after it; in "
+          f"the whole run {poses - received} ({ctl['unanswered']['ticks']} poses unanswered, {commanded - received} "
+          f"commands lost on the way); servos watchdog writes "
+          f"{services['servos']['status']['counters']['watchdog_writes']}, sim late commands "
+          f"{services['sim']['status']['late_commands']}")
