@@ -49,7 +49,7 @@ def run_messages(no_pose: set[int], no_command: set[int], no_state: set[int]) ->
 
 def rebuild(items):
     meta = {"method": "baseline", "gain": "low", "seed": 0, "transient_end_s": 22.3}
-    return trace_from_messages(items, topics=T, meta=meta, delay_ticks=D, dt_s=DT, allow_gaps=True, max_ticks=N)
+    return trace_from_messages(items, topics=T, meta=meta, horizon_ticks=D, dt_s=DT, allow_gaps=True, max_ticks=N)
 
 
 def test_a_run_with_gaps_is_rebuilt_marked_and_measured_over_its_measured_ticks():
@@ -108,7 +108,7 @@ def test_the_loop_latency_is_the_command_stamp_less_the_pose_stamp_per_tick():
         items.append((T.controller_state, msg.encode(msg.ControllerState(
             k, 0, reference=x, error=np.zeros(6), predicted_pose=x, mode="baseline"))))
     meta = {"method": "baseline", "gain": "low", "seed": 0, "transient_end_s": 22.3}
-    tr = trace_from_messages(items, topics=T, meta=meta, delay_ticks=D, dt_s=DT, allow_gaps=True)
+    tr = trace_from_messages(items, topics=T, meta=meta, horizon_ticks=D, dt_s=DT, allow_gaps=True)
     want = np.array([1 + k % 10 for k in range(100) if k != 7], float)
     assert tr.meta["loop_latency_ms"] == {"ticks": 99, "median": float(np.median(want)),
                                           "p99": round(float(np.percentile(want, 99)), 3), "max": 10.0}
