@@ -90,17 +90,19 @@ class EstimatorParams:
     ``jacobian`` "state" (J at (x, u_k)) or "centre" (J at the centre set by ``set_centre``);
     ``backtracking_steps`` step halvings before a step that increases the model residual is dropped (0 = off)."""
 
-    gamma: tuple[float, ...] = (2.32734,)  # calibrated (softsmith calibrate)
+    gamma: tuple[float, ...] = (1.96432,)  # calibrated (softsmith calibrate)
     method: str = "dls"
-    damping_mu: float = 0.05
+    damping_mu: float = 0.02438  # calibrated
     # track x and y; leave z (cables shorten a module only by axial strain), the tilts and the twist (no torsion
     # in a PCC arm) to the null space, centred on the start command
     residual_weights: tuple[float, ...] = (1.0, 1.0, 0.0, 0.0, 0.0, 0.0)
-    centring_gain_per_s: float = 0.43424  # calibrated
+    centring_gain_per_s: float = 0.56284  # calibrated
     # dh/du at the workspace centre: the identified model's dh/du changes sign on module 2's servos away from it
     # and drove the arm off the circle (docs/calibration.md, "The snapping at the range limits")
     jacobian: str = "centre"
-    backtracking_steps: int = 0  # off: as a choice in the calibration search it lost (docs/calibration.md)
+    # a step that raises the model residual halved up to 3 times: without it the estimator runs the commands into
+    # their limits at medium and high gain on some seeds ("snapping", 20-55 mm off the circle; docs/calibration.md)
+    backtracking_steps: int = 3
 
     def __post_init__(self) -> None:
         gamma = self.gamma

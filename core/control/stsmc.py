@@ -68,10 +68,10 @@ class STSMCParams:
     """
 
     # the calibrated baseline controller (softsmith calibrate): k1 is the low gain, scaled by gain_factor_k1
-    k1: tuple[float, ...] = (6.91515,)
-    k2: tuple[float, ...] = (0.677412,)
+    k1: tuple[float, ...] = (5.51313,)
+    k2: tuple[float, ...] = (1.59466,)
     discretisation: str = "explicit"  # forward Euler, as a 50 Hz implementation of the paper's law would be
-    integral_limit: tuple[float, ...] = (0.0277756,)
+    integral_limit: tuple[float, ...] = (0.07392,)
 
     def __post_init__(self) -> None:
         _positive_tuple(self.k1, "k1")

@@ -101,7 +101,7 @@ class ArmParams:
     # elasticity and damping
     bending_stiffness_nm_per_rad: float = 0.6  # k_theta; k_b = k_theta / d^2 (calibrated, see notes)
     axial_stiffness_n_per_m: float = 5000.0
-    damping_ratio: float = 0.0944555  # calibrated (softsmith calibrate)
+    damping_ratio: float = 0.24709  # calibrated (softsmith calibrate; plausible 0.05-0.3, docs/calibration.md)
     cable_stiffness_n_per_m: float = 2000.0  # cable + sheath + pulley compliance (calibrated)
     cable_damping_ns_per_m: float = 0.0
     pretension_n: float = 2.0
@@ -113,9 +113,10 @@ class ArmParams:
     # servos (same limits for all six). The lag and the rate limit are the Dynamixel's own position loop (X
     # series, ROBOTIS e-manual): PWM = KPP e with KPP = P gain / 128 and e in pulses (4096 a turn), the motor's
     # speed ~ PWM / 885 of its no-load speed (XM430-W350: 46 rpm = 4.8 rad/s at 12 V). So du/dt = e / tau with
-    # tau = 885 / (KPP * 4096 / (2 pi) * 4.8 rad/s) = 45 ms at the default P gain 800 (22-90 ms for P gains
-    # 1600-400), saturating at 4.8 rad/s once e > rate * tau (the PWM limit) - a lag and a speed limit.
-    servo_tau_s: float = 0.030
+    # tau = 885 / (KPP * 4096 / (2 pi) * 4.8 rad/s) = 36.2 s / (P gain): 45 ms at the default P gain 800, saturating
+    # at 4.8 rad/s once e > rate * tau (the PWM limit) - a lag and a speed limit. Calibrated: 0.571 s is a compliant
+    # loop, P gain ~63 (a soft arm near people); the controller's model was identified at a stiff one (30 ms)
+    servo_tau_s: float = 0.57127
     servo_rate_rad_per_s: float = 4.8
     # the safe command range around the start command (the circle needs ~2.2-3.6 rad), inside one horn turn
     servo_lower_rad: float = 1.6
@@ -124,7 +125,7 @@ class ArmParams:
     # total play between servo horn and cable (sheath friction, slack; 0 = an ideal drive), and its law:
     # "dead_zone" (the cable waits until the horn has crossed the play) or "dahl" (friction hysteresis: the lost
     # motion builds up smoothly and saturates at half the play; see _actuators)
-    backlash_rad: float = 0.673963  # calibrated (softsmith calibrate)
+    backlash_rad: float = 0.05921  # calibrated (softsmith calibrate; at most 0.1 rad, docs/calibration.md)
     drive_play: str = "dead_zone"
     # where a run starts: every servo at this angle, the arm at the static equilibrium it gives; mid range (pi)
     # is the centre of the workspace (mid height on the axis)
@@ -132,14 +133,14 @@ class ArmParams:
     # the Dynamixel's velocity profile (Profile Velocity(112), Profile Acceleration(108); 0 = infinite, as on the
     # servo): the goal is approached along a trapezoidal velocity trajectory that starts from the profile's present
     # velocity ("velocity override", ROBOTIS e-manual) and the position loop follows that trajectory. Off on the
-    # shipped arm (docs/calibration.md: with it the high gain oscillates with the delay cut too)
+    # shipped arm (docs/calibration.md, "Mechanisms looked at")
     servo_profile_velocity_rad_per_s: float = 0.0
     servo_profile_acceleration_rad_per_s2: float = 0.0
     # the lag chain's dead times (docs/calibration.md, "The lag chain"): a command computed at tick k reaches the
     # servos' targets transport_delay_ticks later (sensing, communication and the servo bus: the paper's 0.14 s), and
     # the pose a tick reports was measured tracker_latency_ticks earlier (the tracker's measurement cycle and filter)
     transport_delay_ticks: int = 7
-    tracker_latency_ticks: int = 0
+    tracker_latency_ticks: int = 5  # calibrated: 0.1 s (an EM tracker's filter lag, docs/calibration.md)
     dt_s: float = 0.02
     # integration: INTEGRATORS, ``substeps`` steps per tick (see _advance_tick). Newmark (implicit in the stiff
     # elastic and cable forces) at 4 substeps: a quarter of the work of Euler at 20 and closer to the converged
