@@ -53,7 +53,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
                  "identify the SINDYc model (pysindy) by exciting the simulated arm or from a recording"),
     "tune": ("experiments.tune_cli", "tune", "tune the learned predictor offline on a recording (paper Sec. IV)"),
     "refine": ("experiments.refine", "refine",
-               "refine the tuned predictor in closed loop, within +-20-50 % (paper Sec. IV), on seeds no study uses"),
+               "refine the tuned predictor in closed loop within 20-50 percent (paper Sec. IV) on seeds no study uses"),
     "calibrate": ("experiments.calibrate", "calibrate",
                   "calibrate the simulated arm and baseline gains against the paper's baseline row (Table I)"),
     "ideal-loop": ("experiments.ideal_loop", "ideal_loop",

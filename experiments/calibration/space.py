@@ -60,17 +60,21 @@ class Param:
         return f"{self.key} in [{self.low:g}, {self.high:g}]{' log' if self.log else ''}"
 
 
-# The space of docs/calibration.md: the arm's free parameters (fixed ones are geometry, masses, stiffnesses
-# chosen for the 1.5-3 Hz first mode, servo data, delay, noise) and the baseline controller's gains. It holds
-# every shipped value (tested), so a plain `softsmith calibrate --trials 0` re-measures the shipped config as is.
+# The space of docs/calibration.md (its last search, with the play's law and the tracker's latency fixed): the
+# arm's free parameters - the servo loop, the play, the damping; the fixed ones are geometry, masses, stiffnesses
+# chosen for the 1.5-3 Hz first mode, servo speed, transport, noise - and the baseline controller's gains, each
+# box its plausible range (docs/calibration.md, "Plausible ranges"). It holds every shipped value (tested), so a
+# plain `softsmith calibrate --trials 0` re-measures the shipped config as is.
 DEFAULT_SPACE: tuple[Param, ...] = (
-    Param("arm.backlash_rad", 0.0, 1.0),
-    Param("arm.damping_ratio", 0.015, 0.2, log=True),
-    Param("controller.stsmc.k1", 0.2, 15.0, log=True),
-    Param("controller.stsmc.k2", 0.01, 3.0, log=True),
-    Param("controller.stsmc.integral_limit", 0.003, 5.0, log=True),
-    Param("controller.estimator.gamma", 0.5, 25.0, log=True),
-    Param("controller.estimator.centring_gain_per_s", 0.03, 5.0, log=True),
+    Param("arm.servo_tau_s", 0.1, 0.8, log=True),
+    Param("arm.backlash_rad", 0.0, 0.1),
+    Param("arm.damping_ratio", 0.05, 0.3),
+    Param("controller.stsmc.k1", 1.0, 15.0, log=True),
+    Param("controller.stsmc.k2", 0.05, 2.0, log=True),
+    Param("controller.stsmc.integral_limit", 0.002, 0.1, log=True),
+    Param("controller.estimator.gamma", 1.0, 20.0, log=True),
+    Param("controller.estimator.centring_gain_per_s", 0.1, 2.0, log=True),
+    Param("controller.estimator.damping_mu", 0.02, 1.0, log=True),
 )
 
 

@@ -39,9 +39,11 @@ def actuator_scalars(alpha: float, max_step: float, half_play: float = 0.0, play
 
 QUIET = dict(param_jitter=0.0, servo_noise_rad=0.0, tracker_noise_position_m=0.0, tracker_noise_angle_rad=0.0)
 #: the arm these tests' closed forms are written for: an ideal drive over a full horn turn, starting at 0, the
-#: reference's damping, the 20-substep reference integrator (the shipped defaults are the calibrated arm's)
+#: design's damping, a stiff servo loop (30 ms), the paper's dead time without tracker latency, the 20-substep
+#: reference integrator (the shipped defaults are the calibrated arm's)
 REFERENCE_ARM = dict(servo_lower_rad=0.0, servo_upper_rad=2.0 * math.pi, initial_command_rad=0.0, backlash_rad=0.0,
-                     damping_ratio=0.1, integrator="semi_implicit_euler", substeps=20)
+                     damping_ratio=0.1, integrator="semi_implicit_euler", substeps=20, servo_tau_s=0.030,
+                     transport_delay_ticks=7, tracker_latency_ticks=0)
 #: the integrators as the tests run them: the 20-substep reference and the shipped one (ArmParams' default)
 SCHEMES = {"euler20": dict(integrator="semi_implicit_euler", substeps=20), "newmark4": dict(integrator="newmark",
                                                                                             substeps=4)}

@@ -12,10 +12,10 @@ from core.control.sindy import SindyModel, feature_names
 
 DT = 0.02
 LOWER, UPPER = -np.ones(6), np.ones(6)
-#: the estimator these tests' closed forms are written for: every residual weighted, no centring, J at (x, u); the
-#: shipped defaults (EstimatorParams) are the calibrated arm's
+#: the estimator these tests' closed forms are written for: every residual weighted, no centring, J at (x, u), the
+#: plain step (no backtracking); the shipped defaults (EstimatorParams) are the calibrated arm's
 REFERENCE_ESTIMATOR = dict(gamma=(20.0,), damping_mu=0.01, residual_weights=(1.0,), centring_gain_per_s=0.0,
-                           jacobian="state")
+                           jacobian="state", backtracking_steps=0)
 
 
 def estimator_params(**kw) -> EstimatorParams:

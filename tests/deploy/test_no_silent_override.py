@@ -187,7 +187,8 @@ def test_ideal_loop_takes_the_files_law_and_refuses_what_it_sets(tmp_path):
     from experiments.ideal_loop import ArmLoop, IdealLoop, loops_from_args
 
     law = _toml(tmp_path, "law.toml", "[controller.stsmc]\nk2 = [0.5]\ndiscretisation = \"implicit\"\n"
-                                      "[arm]\ntransport_delay_ticks = 5\n[protocol]\nduration_s = 30.0\n")
+                                      "[arm]\ntransport_delay_ticks = 5\ntracker_latency_ticks = 0\n"
+                                      "[protocol]\nduration_s = 30.0\n")
     loops = loops_from_args(_ideal_args(["--config", law, "--gammas", "2", "--input-ratios", "1"]))
     assert loops == [IdealLoop(gamma_per_s=2.0, input_ratio=1.0, k2=0.5, discretisation="implicit", delay_ticks=5,
                                duration_s=30.0)]

@@ -237,8 +237,8 @@ def test_integer_choices_are_bare_numbers_and_the_base_value_is_one_of_them():
     steps = parse_param("controller.estimator.backtracking_steps=0|3")
     assert override_text(steps, "3") == "controller.estimator.backtracking_steps=3"
     assert load_run_config((), [override_text(steps, "3")]).controller.estimator.backtracking_steps == 3
-    assert current_value(load_run_config(), steps) == "0"  # shipped: off
-    assert steps.clip(current_value(load_run_config(), steps)) == "0"  # a valid base trial for Optuna
+    assert current_value(load_run_config(), steps) == "3"  # shipped: on
+    assert steps.clip(current_value(load_run_config(), steps)) == "3"  # a valid base trial for Optuna
     with pytest.raises(ConfigError, match="is an integer; choice 'many' is not"):
         override_text(Param("controller.estimator.backtracking_steps", choices=("0", "many")), "many")
 

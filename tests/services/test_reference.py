@@ -64,10 +64,10 @@ def controller(config, *, external: bool, params: ControllerServiceParams | None
 
 @pytest.fixture(scope="module")
 def built_in_and_published():
-    """The built-in circle and the same circle published by ReferenceService, seeds 0 and 1 of the built-in."""
+    """The built-in circle and the same circle published by ReferenceService, seeds 0-4 of the built-in."""
     config = circle_config()
     builtin = {seed: run_lockstep(config, [controller(config, external=False)], topics=TOPICS, seed=seed)[0]
-               for seed in (0, 1)}
+               for seed in range(5)}
     sent, services = run_lockstep(config, [lambda bus: ReferenceService(bus, config, topics=TOPICS),
                                            controller(config, external=True)], topics=TOPICS, seed=0)
     return config, builtin, sent, services
@@ -85,9 +85,11 @@ def test_the_controller_follows_a_published_circle_like_the_built_in_one(built_i
     trajectory = make_trajectory(config.trajectory, first.to_vector())
     r1, r1_dot = trajectory.sample(DT)
     np.testing.assert_allclose(ours[0].reference, r1 - r1_dot * DT, rtol=0, atol=1e-15)
-    # the same tracking error: closer to the built-in run of the same seed than that run is to another seed's
+    # the same tracking error: closer to the built-in run of the same seed than that run is to the other seeds' (the
+    # mean distance over four of them: one other seed alone may land close by chance)
     same_seed = abs(tracking_rms_mm(sent, config, 0) - tracking_rms_mm(builtin[0], config, 0))
-    noise = abs(tracking_rms_mm(builtin[1], config, 1) - tracking_rms_mm(builtin[0], config, 0))
+    noise = float(np.mean([abs(tracking_rms_mm(builtin[s], config, s) - tracking_rms_mm(builtin[0], config, 0))
+                           for s in range(1, 5)]))
     assert same_seed < 0.1 * noise, (same_seed, noise)
     status = services[-1].status()["reference"]
     assert status == {"source": "external", "state": "live", "accepted": config.n_ticks, "rejected": {},
