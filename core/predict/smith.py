@@ -61,13 +61,13 @@ def _positive_tuple(name: str, values: tuple[float, ...], n: int | None = None) 
 @dataclass(frozen=True)
 class NormalisationParams:
     """Divisors per input group and for the target (see the module docstring). The defaults are ``softsmith
-    tune``'s on a 60 s baseline recording of the calibrated arm at medium gain (docs/calibration.md,
-    "Predictor"); they serve every method."""
+    tune``'s on a 60 s baseline recording of the calibrated arm at medium gain (seed 100), refined in closed loop by
+    ``softsmith refine`` on seeds 100-104 (docs/calibration.md, "Predictor"); they serve every method."""
 
-    pose_scale: tuple[float, ...] = (0.0234, 0.055, 0.0358, 0.837, 0.624, 1.35)
-    velocity_scale: tuple[float, ...] = (0.177, 0.0882, 0.161, 0.688, 0.78, 0.226)
-    feature_scale: tuple[float, ...] = (0.567,)
-    target_scale: tuple[float, ...] = (0.00105, 0.00553, 0.0337, 0.281, 0.0136, 0.0616)
+    pose_scale: tuple[float, ...] = (0.0549, 0.0364, 0.169, 0.297, 0.383, 1.67)
+    velocity_scale: tuple[float, ...] = (0.468, 0.130, 0.0875, 0.135, 0.667, 0.108)
+    feature_scale: tuple[float, ...] = (0.190,)
+    target_scale: tuple[float, ...] = (0.000350, 0.0117, 0.0102, 0.0577, 0.00599, 0.144)
 
     def __post_init__(self) -> None:
         _positive_tuple("pose_scale", self.pose_scale, POSE_DIM)
