@@ -42,7 +42,7 @@ otherwise drift (slackening a module's cables until it loses authority).
 no step at all) until the weighted model residual |W (v - h(x, u_{k+1}))| is no larger than
 |W (v - h(x, u_k))|. Where the model's own h slopes against the J0 direction (the same fit artefact, seen
 at high gain on the simulated arm) the plain step runs the command into the limits; with backtracking it
-holds instead. Off (0) by default (docs/calibration.md says why).
+holds instead. 3 by default (docs/calibration.md, "The snapping at the range limits").
 
 Per step (reads x, u_k and v of this tick, produces u_{k+1}): forward Euler then projection onto the
 servo limits::

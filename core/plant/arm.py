@@ -136,7 +136,7 @@ class ArmParams:
     # shipped arm (docs/calibration.md, "Mechanisms looked at")
     servo_profile_velocity_rad_per_s: float = 0.0
     servo_profile_acceleration_rad_per_s2: float = 0.0
-    # the lag chain's dead times (docs/calibration.md, "The lag chain"): a command computed at tick k reaches the
+    # the lag chain's dead times (docs/calibration.md, "The arm's lag chain"): a command computed at tick k reaches the
     # servos' targets transport_delay_ticks later (sensing, communication and the servo bus: the paper's 0.14 s), and
     # the pose a tick reports was measured tracker_latency_ticks earlier (the tracker's measurement cycle and filter)
     transport_delay_ticks: int = 7

@@ -68,8 +68,8 @@ class KRLSTParams:
     nu]: noise-to-signal ratio c > 0; length_scale [kernelpar s] > 0 of exp(-|x-x'|^2 / (2 s^2));
     jitter [eps] > 0 (keep >= 1e-8 in float64); mode: "b2p" (back-to-prior, default) or "ui"
     (uncertainty injection, winds up). The budget is the paper's; forgetting, regularization and length scale
-    are ``softsmith tune``'s then ``softsmith refine``'s (docs/calibration.md, "Predictor"), for inputs normalised by the predictor's
-    default normalisation.
+    are ``softsmith tune``'s then ``softsmith refine``'s (docs/calibration.md, "Predictor"), for inputs
+    normalised by the predictor's default normalisation.
     """
 
     budget: int = 80

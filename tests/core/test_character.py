@@ -47,7 +47,7 @@ def test_the_low_gain_baseline_lags_as_a_round_circle(low):
     assert math.isfinite(stable)
     assert abs(stable / PAPER_LOW_STABLE_MM - 1.0) <= 0.30
     character = path_character(result.trace, config.protocol.transient_end_s)
-    # the shipped arm's mean over the held-out seeds is 0.09 (docs/calibration.md: the 0.08 of the acceptance is
+    # the shipped arm's mean over the held-out seeds is 0.099 (docs/calibration.md: the 0.08 of the acceptance is
     # missed); a dead zone's triangle is 0.18: the bound keeps the circle a circle
     assert character.roundness_cv <= 0.12
     split = circle_decomposition(result.trace, config.protocol.transient_end_s)
