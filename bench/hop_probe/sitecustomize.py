@@ -37,9 +37,9 @@ def _install(directory: str) -> None:
     service.ArrivalPasses.__call__ = arrival
     put_call = zenoh_bus._ZenohPublisher.put
 
-    def put(self, payload):
+    def put(self, payload, **kwargs):
         t0 = time.time_ns()
-        put_call(self, payload)
+        put_call(self, payload, **kwargs)
         records["put"].append((self.key.split("/", 2)[-1], t0, time.time_ns()))
 
     zenoh_bus._ZenohPublisher.put = put
