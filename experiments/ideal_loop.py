@@ -133,7 +133,7 @@ class ArmLoop:
 
     def decomposition(self, k1: float, seed: int) -> CircleDecomposition:
         from core.run.closed_loop import run_experiment
-        from core.run.config import with_keys
+        from core.run.config import with_keys, with_lag_cut
         from core.run.metrics import circle_decomposition
 
         # the keys ideal-loop sets (refused up front when a user's config gives them: loops_from_args)
@@ -141,10 +141,7 @@ class ArmLoop:
                                       "controller.estimator.gamma": (float(self.gamma_per_s),),
                                       "predictor.enabled": False}, by="softsmith ideal-loop --arm")
         if self.lag_cut:  # the column with the dead time cut: beside the configured one
-            cut = cfg.arm.lag_cut()
-            cfg = with_keys(cfg, {"arm.transport_delay_ticks": cut.transport_delay_ticks,
-                                  "arm.tracker_latency_ticks": cut.tracker_latency_ticks}, variant=True,
-                            by="softsmith ideal-loop's column with the dead time cut to one tick")
+            cfg = with_lag_cut(cfg, by="softsmith ideal-loop's column with the dead time cut to one tick")
         try:
             result = run_experiment(cfg, seed=seed, model=self.model)
         except Exception:  # a loop that diverges is a NaN cell, not the end of the table

@@ -76,6 +76,10 @@ _DEAD_ZONE, _DAHL = range(2)
 # Parameters
 
 
+#: the fields ``ArmParams.lag_cut`` sets: the chain's dead time cut to one tick, the servo loop as it is
+LAG_CUT = {"transport_delay_ticks": 1, "tracker_latency_ticks": 0}
+
+
 @dataclass(frozen=True)
 class ArmParams:
     """Physical and simulation parameters of the arm.
@@ -210,9 +214,9 @@ class ArmParams:
         return self.dead_time_ticks + int(round(self.servo_tau_s / self.dt_s))
 
     def lag_cut(self) -> ArmParams:
-        """The same arm with its dead time cut to one tick (transport 1, no tracker latency): the check that the
-        delay, not the rest of the arm, is what makes the high gain fail."""
-        return dataclasses.replace(self, transport_delay_ticks=1, tracker_latency_ticks=0)
+        """The same arm with its dead time cut to one tick (``LAG_CUT``: transport 1, no tracker latency): the check
+        that the delay, not the rest of the arm, is what makes the high gain fail."""
+        return dataclasses.replace(self, **LAG_CUT)
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from common.errors import ConfigError
 from core.control.controller import GAIN_FACTORS, ControllerParams
 from core.control.observer import ObserverParams
 from core.control.trajectories import TrajectoryParams
-from core.plant.arm import ArmParams
+from core.plant.arm import LAG_CUT, ArmParams
 from core.predict.features import METHODS
 from core.predict.smith import PredictorParams
 
@@ -188,6 +188,12 @@ def with_keys(config: RunConfig, settings: Mapping[str, Any], *, by: str, varian
                               f"{key} = {cfg.toml_value(cfg.to_dict(old))}: drop one of them")
         config = _set(config, parts, new)
     return config
+
+
+def with_lag_cut(config: RunConfig, *, by: str) -> RunConfig:
+    """``config`` with the arm's dead time cut to one tick (``ArmParams.lag_cut``), a named variant beside the
+    configured run (``by`` says which)."""
+    return with_keys(config, {f"arm.{name}": value for name, value in LAG_CUT.items()}, variant=True, by=by)
 
 
 def run_settings(method: str | None = None, gain: str | None = None) -> dict[str, Any]:

@@ -235,12 +235,9 @@ def trial_overrides(base_overrides: Sequence[str], overrides: Sequence[str]) -> 
 
 def lag_cut_config(config: Any) -> Any:
     """``config`` with the arm's dead time cut to one tick (``ArmParams.lag_cut``), beside the configured one."""
-    from core.run.config import with_keys
+    from core.run.config import with_lag_cut
 
-    cut = config.arm.lag_cut()
-    return with_keys(config, {"arm.transport_delay_ticks": cut.transport_delay_ticks,
-                              "arm.tracker_latency_ticks": cut.tracker_latency_ticks}, variant=True,
-                     by="softsmith calibrate's lag cut")
+    return with_lag_cut(config, by="softsmith calibrate's lag cut")
 
 
 def evaluate(trial: Trial, evaluator: Any, seeds: Sequence[int], paper: dict[tuple[str, str], float],

@@ -18,7 +18,7 @@ import math
 import pytest
 
 from core.run.closed_loop import run_experiment
-from core.run.config import RunConfig, with_keys
+from core.run.config import RunConfig, with_lag_cut
 from core.run.metrics import circle_decomposition, path_character
 
 SEED = 40
@@ -28,10 +28,7 @@ PAPER_LOW_STABLE_MM = 21.59
 def _run(gain: str, *, cut: bool = False):
     config = RunConfig()
     if cut:
-        arm = config.arm.lag_cut()
-        config = with_keys(config, {"arm.transport_delay_ticks": arm.transport_delay_ticks,
-                                    "arm.tracker_latency_ticks": arm.tracker_latency_ticks}, variant=True,
-                           by="the character test's lag cut")
+        config = with_lag_cut(config, by="the character test's lag cut")
     result = run_experiment(config, method="baseline", gain=gain, seed=SEED)
     return result, config
 
