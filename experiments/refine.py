@@ -43,11 +43,11 @@ from core.run.config import RunConfig, load_run_config
 from core.run.flags import add_run_flags, flag_settings, parse_seeds
 from experiments.engine import TaskLost, add_engine_arguments, warm_closed_loop
 from experiments.search import add_search_arguments, finished, open_search, plot_search, run_trials
+from experiments.stats import GAINS
 
-#: the factors searched: name -> (how it applies to the predictor's params)
+#: the factors searched (how each applies: ``refined_predictor``)
 FACTORS = ("length_scale", "regularization", "one_minus_forgetting", "pose_scale", "velocity_scale",
            "feature_scale", "target_scale")
-GAINS = ("low", "medium", "high")
 #: seeds outside every study (0-19) and the calibration's held-out ones (40-79)
 DEFAULT_SEEDS = "100-104"
 

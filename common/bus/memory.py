@@ -221,7 +221,7 @@ class MemoryBus(Bus):
         self._queryables: list[_MemoryQueryable] = []
 
     def session(self) -> MemoryBus:
-        """Another session on the same hub."""
+        """A second bus on the same hub (what another process's Zenoh session would be)."""
         return MemoryBus(self.hub)
 
     def _check_open(self, what: str) -> None:
