@@ -113,6 +113,9 @@ class Ros2Bridge(Service):
         self.decode = msg.DecodeCounter()
         self._node_token = bus.liveliness_token(self.node.token())
         self.outbound = [_Outbound(bus, self.node, i, b) for i, b in enumerate(rosmsg.BRIDGED, start=1)]
+        # each source stream's topics, looked up once per message
+        self._outbound_of = {name: [o for o in self.outbound if o.bridged.stream == name]
+                             for name in rosmsg.SOURCE_STREAMS}
         streams = topics.streams()
         self._sources = {name: bus.queue(streams[name], 4096, wake=False) for name in rosmsg.SOURCE_STREAMS}
         self._classes = {name: dataflow.stream(name).message for name in rosmsg.SOURCE_STREAMS}
@@ -159,9 +162,8 @@ class Ros2Bridge(Service):
                 busy = True
                 if name == "pose":
                     self._on_pose(m)
-                for out in self.outbound:
-                    if out.bridged.stream == name:
-                        out.put(out.bridged.make(m, self.base_frame, self.tip_frame))
+                for out in self._outbound_of[name]:
+                    out.put(out.bridged.make(m, self.base_frame, self.tip_frame))
         return busy
 
     def _on_pose(self, pose: msg.Pose) -> None:
