@@ -278,7 +278,8 @@ class LearnedSmithPredictor:
         """Restore :meth:`state_dict`. A state of a differently configured predictor -> ConfigError;
         missing keys, wrong shapes or non-finite values -> InputError; either way nothing changes."""
         try:
-            if "horizon_ticks" not in state and "delay_ticks" in state:  # the horizon under its earlier name, delay_ticks
+            # a snapshot that holds the horizon under its earlier name, delay_ticks
+            if "horizon_ticks" not in state and "delay_ticks" in state:
                 state = {**state, "horizon_ticks": state["delay_ticks"]}
             for name in ("n_servos", "horizon_ticks", "dt_s"):
                 if state[name] != getattr(self, name):
